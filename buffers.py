@@ -1,0 +1,174 @@
+"""MultiTaskBuffer: one replay buffer per task, with a long or a short memory for inference data.
+
+    buf = MultiTaskBuffer(num_tasks=80, memory="short")
+    buf.start_collection(task)                    # right before new data for `task` is collected
+    buf.add_trajectory(task, {"obs": ..., "action": ..., "reward": ..., "next_obs": ..., "done": ...})
+    rl_batch = buf.sample_transitions(task, 256, rng)   # SAC: every stored transition of the task
+    context = buf.sample_context(task, 100, rng)        # task inference: the memory window only
+
+The RL sampler is the same in both modes; the memory strategy acts only through `inference_window`.
+"""
+
+import numpy as np
+
+MEMORY_MODES = ("long", "short")
+
+
+def inference_window(memory, rounds, for_inference, current_round):
+    """Which stored trajectories of a task the inference network may sample (a boolean mask).
+
+    Long memory: every trajectory ever stored for inference, so the encoder sees the task's whole
+    history, collected by many past policies. Short memory: only trajectories from the latest
+    collection round (PEARL clears a task's context buffer right before collecting for it), so the
+    encoder sees data of the current policy only. `rounds` holds each trajectory's collection round.
+    """
+    if memory == "long":
+        return for_inference
+    return for_inference & (rounds == current_round)
+
+
+class TaskStorage:
+    """The transitions of one task in preallocated ring arrays, plus one row of metadata per trajectory."""
+
+    def __init__(self, capacity):
+        self.capacity = capacity
+        self.arrays = None  # key -> array [allocated, ...], created by the first trajectory
+        self.num_added = 0  # transitions ever added; transition i lives in slot i % capacity
+        self.round = 0  # current collection round, advanced by start_collection
+        # Trajectory metadata: start (absolute index), length, round, for_inference.
+        self.traj_start = np.zeros(16, np.int64)
+        self.traj_length = np.zeros(16, np.int64)
+        self.traj_round = np.zeros(16, np.int64)
+        self.traj_for_inference = np.zeros(16, bool)
+        self.num_traj = 0
+
+    @property
+    def size(self):
+        return min(self.num_added, self.capacity)
+
+    def check_keys(self, traj):
+        if not isinstance(traj, dict) or not traj:
+            raise ValueError("a trajectory must be a non-empty dict of arrays")
+        traj = {key: np.asarray(value) for key, value in traj.items()}
+        lengths = {key: (value.shape[0] if value.ndim else 0) for key, value in traj.items()}
+        length = lengths[next(iter(traj))]
+        if length == 0 or any(n != length for n in lengths.values()):
+            raise ValueError(f"all arrays of a trajectory need the same non-zero first dim, got {lengths}")
+        if length > self.capacity:
+            raise ValueError(f"trajectory of length {length} exceeds the capacity {self.capacity}")
+        if self.arrays is not None:
+            expected = {key: array.shape[1:] for key, array in self.arrays.items()}
+            got = {key: value.shape[1:] for key, value in traj.items()}
+            if expected != got:
+                raise ValueError(f"trajectory keys/shapes {got} do not match this task's {expected}")
+        return traj, length
+
+    def grow(self, needed):
+        """Double the arrays (up to capacity) until `needed` transitions fit; only before the ring wraps."""
+        allocated = len(next(iter(self.arrays.values())))
+        if needed <= allocated or allocated == self.capacity:
+            return
+        new_size = allocated
+        while new_size < min(needed, self.capacity):
+            new_size = min(2 * new_size, self.capacity)
+        for key, array in self.arrays.items():
+            bigger = np.zeros((new_size,) + array.shape[1:], array.dtype)
+            bigger[:allocated] = array
+            self.arrays[key] = bigger
+
+    def add(self, traj, for_inference):
+        traj, length = self.check_keys(traj)
+        if self.arrays is None:
+            first_size = min(self.capacity, max(1024, length))
+            self.arrays = {k: np.zeros((first_size,) + v.shape[1:], v.dtype) for k, v in traj.items()}
+        self.grow(self.num_added + length)
+        slots = (self.num_added + np.arange(length)) % len(next(iter(self.arrays.values())))
+        for key, value in traj.items():
+            self.arrays[key][slots] = value
+        if self.num_traj == len(self.traj_start):
+            for name in ("traj_start", "traj_length", "traj_round", "traj_for_inference"):
+                setattr(self, name, np.resize(getattr(self, name), 2 * self.num_traj))
+        i = self.num_traj
+        self.traj_start[i], self.traj_length[i] = self.num_added, length
+        self.traj_round[i], self.traj_for_inference[i] = self.round, for_inference
+        self.num_traj += 1
+        self.num_added += length
+
+    def window(self, memory):
+        """Indices of the trajectories in the inference window that are still fully stored (FIFO)."""
+        n = self.num_traj
+        alive = self.traj_start[:n] >= self.num_added - self.capacity
+        in_window = inference_window(memory, self.traj_round[:n], self.traj_for_inference[:n], self.round)
+        return np.flatnonzero(alive & in_window)
+
+    def gather(self, absolute_indices):
+        slots = absolute_indices % len(next(iter(self.arrays.values())))
+        return {key: array[slots] for key, array in self.arrays.items()}
+
+
+class MultiTaskBuffer:
+    """Per-task replay storage (SPEC section 3); `capacity` is in transitions per task, FIFO."""
+
+    def __init__(self, num_tasks, memory="long", capacity=100_000):
+        if memory not in MEMORY_MODES:
+            raise ValueError(f"unknown memory mode {memory!r}; expected one of {MEMORY_MODES}")
+        if int(num_tasks) < 1 or int(capacity) < 1:
+            raise ValueError(f"num_tasks and capacity must be positive, got {num_tasks} and {capacity}")
+        self.memory = memory
+        self.tasks = [TaskStorage(int(capacity)) for _ in range(int(num_tasks))]
+
+    def storage(self, task, n=1):
+        if not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"batch size must be a positive integer, got {n!r}")
+        if not 0 <= task < len(self.tasks):
+            raise ValueError(f"task index {task} out of range [0, {len(self.tasks)})")
+        return self.tasks[task]
+
+    def start_collection(self, task):
+        """A new collection round begins for `task`: in short memory its older inference data leaves the window."""
+        self.storage(task).round += 1
+
+    def add_trajectory(self, task, traj, for_inference=True):
+        self.storage(task).add(traj, bool(for_inference))
+
+    def sample_transitions(self, task, n, rng):
+        """RL batch: n transitions uniformly over ALL stored transitions of the task (both modes)."""
+        storage = self.storage(task, n)
+        if storage.size == 0:
+            raise ValueError(f"task {task} has no stored transitions to sample")
+        newest = storage.num_added
+        return storage.gather(rng.integers(newest - storage.size, newest, size=n))
+
+    def sample_context(self, task, n, rng):
+        """Inference batch: n transitions uniformly over the window, returned in collection order."""
+        storage = self.storage(task, n)
+        trajs = self.nonempty_window(task)
+        lengths = storage.traj_length[trajs]
+        offsets = np.concatenate(([0], np.cumsum(lengths)))
+        picks = np.sort(rng.integers(0, offsets[-1], size=n))
+        which = np.searchsorted(offsets, picks, side="right") - 1
+        return storage.gather(storage.traj_start[trajs][which] + picks - offsets[which])
+
+    def sample_trajectories(self, task, n, rng):
+        """Inference batch: n whole trajectories from the window (equal lengths), arrays [n, T, ...]."""
+        storage = self.storage(task, n)
+        trajs = self.nonempty_window(task)
+        lengths = storage.traj_length[trajs]
+        if np.any(lengths != lengths[0]):
+            raise ValueError(f"task {task}: window trajectories have different lengths {np.unique(lengths)}")
+        chosen = trajs[rng.integers(0, len(trajs), size=n)]
+        return storage.gather(storage.traj_start[chosen][:, None] + np.arange(lengths[0]))
+
+    def nonempty_window(self, task):
+        trajs = self.storage(task).window(self.memory)
+        if len(trajs) == 0:
+            raise ValueError(f"task {task}: the {self.memory}-memory inference window is empty "
+                             "(no for_inference data since the last start_collection?)")
+        return trajs
+
+    def num_transitions(self, task):
+        return self.storage(task).size
+
+    def num_inference_transitions(self, task):
+        storage = self.storage(task)
+        return int(storage.traj_length[storage.window(self.memory)].sum())

@@ -1,0 +1,184 @@
+"""The four meta-RL task families of the study (SPEC section 2), on gymnasium 1.x and MuJoCo.
+
+    env = make_env("point", seed=0)
+    env.set_task(env.train_tasks[3])        # one row of the fixed task set
+    obs, info = env.reset()
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+
+Every env carries the same task set in every process (drawn from TASK_SEED), ends episodes by
+`truncated=True` after `max_episode_steps` steps, never sets `terminated`, and reports
+`info["success"]`, `info["position"]` (agent xy) and, for the sparse tasks, `info["dense_reward"]`.
+The envs are returned bare (no gymnasium wrappers), so these attributes are reachable directly.
+"""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.mujoco.ant_v5 import AntEnv
+from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+
+ENV_NAMES = ("point", "point-dense", "cheetah", "ant")
+TASK_SEED = 1337  # one fixed draw of the task sets, shared by every run, algorithm and seed
+GOAL_RADIUS = 0.2  # success disc around the goal (point robot and ant)
+VELOCITY_BAND = 0.5  # cheetah's sparse bonus: |v - v*| <= 0.5
+
+
+def semicircle_goals(num_tasks, rng):
+    """Goals on the upper unit semicircle, angle ~ U(0, pi); rows are (x, y)."""
+    angles = rng.uniform(0.0, math.pi, size=num_tasks)
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1)
+
+
+def make_task_sets(name):
+    """The fixed (train_tasks, test_tasks) of an env family, identical in every process."""
+    rng = np.random.default_rng(TASK_SEED)
+    if name in ("point", "point-dense", "ant"):
+        tasks = semicircle_goals(80 + 20, rng)
+        return tasks[:80], tasks[80:]
+    if name == "cheetah":
+        tasks = rng.uniform(0.0, 3.0, size=(100 + 20, 1))  # target velocities v*
+        return tasks[:100], tasks[100:]
+    raise ValueError(f"unknown env {name!r}; expected one of {ENV_NAMES}")
+
+
+class TaskMixin:
+    """Task set, `set_task`/`task`, the horizon and input checks shared by all four envs."""
+
+    def init_tasks(self, name, horizon):
+        self.train_tasks, self.test_tasks = make_task_sets(name)
+        self.max_episode_steps = horizon
+        self.elapsed_steps = 0
+        self._task = self.train_tasks[0].copy()
+
+    @property
+    def task(self):
+        return self._task.copy()
+
+    def set_task(self, task):
+        task = np.asarray(task, dtype=np.float64)
+        if task.shape != self._task.shape:
+            raise ValueError(f"task must have shape {self._task.shape}, got {task.shape}")
+        self._task = task.copy()
+
+    def checked_action(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {action.shape}")
+        return np.clip(action, -1.0, 1.0)
+
+    def tick(self):
+        """Count a step; True when the horizon H is reached (a time limit, never a terminal state)."""
+        self.elapsed_steps += 1
+        return self.elapsed_steps >= self.max_episode_steps
+
+
+class PointRobotEnv(TaskMixin, gym.Env):
+    """2-D point robot, p' = p + 0.1 a. Sparse: r = 1 inside the goal disc; dense: r = -||p' - g||."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, dense=False):
+        self.dense = dense
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.init_tasks("point", horizon=60)
+        self._position = np.zeros(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.elapsed_steps = 0
+        # Start outside the ring of possible goals (BOReL): redraw while 0.8 <= ||p|| <= 1.2.
+        while True:
+            self._position = self.np_random.uniform((-1.5, -0.5), (1.5, 1.5))
+            if not 0.8 <= math.hypot(*self._position) <= 1.2:
+                break
+        return self._position.astype(np.float32), {"position": self._position.copy()}
+
+    def step(self, action):
+        self._position = self._position + 0.1 * self.checked_action(action)
+        distance = math.hypot(self._position[0] - self._task[0], self._position[1] - self._task[1])
+        success = distance <= GOAL_RADIUS
+        reward = -distance if self.dense else float(success)
+        info = {"success": success, "position": self._position.copy(), "dense_reward": -distance}
+        return self._position.astype(np.float32), reward, False, self.tick(), info
+
+
+class SparseHalfCheetahVelEnv(TaskMixin, HalfCheetahEnv):
+    """HalfCheetah-v5 running at a target velocity v*: r = -|v - v*| - 0.05||a||^2 + 1[|v - v*| <= 0.5]."""
+
+    def __init__(self):
+        HalfCheetahEnv.__init__(self)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (17,), np.float32)
+        self.init_tasks("cheetah", horizon=200)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed)
+        self.elapsed_steps = 0
+        return obs.astype(np.float32), info
+
+    def step(self, action):
+        action = self.checked_action(action)
+        x_before = self.data.qpos[0]
+        self.do_simulation(action, self.frame_skip)
+        x_velocity = (self.data.qpos[0] - x_before) / self.dt
+        speed_error = abs(x_velocity - self._task[0])
+        dense_reward = -speed_error - 0.05 * float(action @ action)
+        success = bool(speed_error <= VELOCITY_BAND)
+        info = {
+            "success": success,
+            "position": np.array([self.data.qpos[0], 0.0]),
+            "dense_reward": dense_reward,
+            "x_velocity": float(x_velocity),
+        }
+        obs = self._get_obs().astype(np.float32)
+        return obs, dense_reward + float(success), False, self.tick(), info
+
+
+class AntSemiCircleEnv(TaskMixin, AntEnv):
+    """Ant-v5 walking to a goal on the semicircle: r = -||xy - g||_1 - 0.1||a||^2 (BOReL's ant-semicircle)."""
+
+    def __init__(self):
+        AntEnv.__init__(
+            self,
+            exclude_current_positions_from_observation=False,  # the torso xy is part of the state
+            include_cfrc_ext_in_observation=False,
+            terminate_when_unhealthy=False,
+            healthy_reward=0.0,
+            contact_cost_weight=0.0,
+        )
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (29,), np.float32)
+        self.init_tasks("ant", horizon=200)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed)  # keeps gymnasium's small reset noise
+        self.elapsed_steps = 0
+        return obs.astype(np.float32), info
+
+    def step(self, action):
+        action = self.checked_action(action)
+        self.do_simulation(action, self.frame_skip)
+        xy = self.data.qpos[:2].copy()  # free-joint position of the torso
+        offset = xy - self._task
+        reward = -float(np.abs(offset).sum()) - 0.1 * float(action @ action)
+        info = {"success": math.hypot(*offset) <= GOAL_RADIUS, "position": xy}
+        obs = self._get_obs().astype(np.float32)
+        return obs, reward, False, self.tick(), info
+
+
+def make_env(name, seed=None):
+    """A bare task env by name (one of ENV_NAMES); `seed` seeds its reset noise / start positions."""
+    if name == "point":
+        env = PointRobotEnv(dense=False)
+    elif name == "point-dense":
+        env = PointRobotEnv(dense=True)
+    elif name == "cheetah":
+        env = SparseHalfCheetahVelEnv()
+    elif name == "ant":
+        env = AntSemiCircleEnv()
+    else:
+        raise ValueError(f"unknown env {name!r}; expected one of {ENV_NAMES}")
+    if seed is not None:
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+    return env
