@@ -103,7 +103,7 @@ class TaskStorage:
 
     def gather(self, absolute_indices):
         slots = absolute_indices % len(next(iter(self.arrays.values())))
-        return {key: array[slots] for key, array in self.arrays.items()}
+        return {key: array.take(slots, axis=0) for key, array in self.arrays.items()}
 
 
 class MultiTaskBuffer:

@@ -1,0 +1,400 @@
+"""Tests for buffers.py (SPEC section 3): the long/short inference window, the RL sampler, FIFO, errors.
+
+Every test trajectory carries its own provenance inside its arrays: `round` (collection round id),
+`task` (task index), `kind` (1 = inference data, 0 = RL-only) and `serial` (a per-task running index of
+the transition), so a sampled batch tells exactly where each of its rows came from.
+"""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from buffers import MultiTaskBuffer  # noqa: E402
+
+
+class Feeder:
+    """Adds tagged trajectories to a buffer and keeps the per-task serial counter."""
+
+    def __init__(self, buf):
+        self.buf = buf
+        self.serial = {}
+
+    def add(self, task, T=10, round_id=0, for_inference=True):
+        start = self.serial.get(task, 0)
+        self.serial[task] = start + T
+        self.buf.add_trajectory(task, make_traj(T, round_id, task, start, for_inference), for_inference=for_inference)
+        return start
+
+
+def make_traj(T, round_id=0, task=0, start=0, for_inference=True):
+    serial = np.arange(start, start + T)
+    return {
+        "obs": np.stack([serial, serial + 0.5, serial + 0.25], axis=1).astype(np.float32),
+        "action": np.full((T, 2), round_id, np.float32),
+        "reward": serial.astype(np.float32) * -1.0,
+        "next_obs": np.stack([serial + 1, serial + 1.5, serial + 1.25], axis=1).astype(np.float32),
+        "done": serial % 2 == 0,
+        "round": np.full(T, round_id, np.int64),
+        "task": np.full(T, task, np.int64),
+        "kind": np.full(T, int(for_inference), np.int64),
+        "serial": serial,
+    }
+
+
+def assert_rows_consistent(batch):
+    """Each sampled row is one transition: all keys of the row agree with its serial number."""
+    serial = batch["serial"]
+    np.testing.assert_array_equal(batch["obs"][..., 0], serial.astype(np.float32))
+    np.testing.assert_array_equal(batch["next_obs"][..., 0], (serial + 1).astype(np.float32))
+    np.testing.assert_array_equal(batch["reward"], -serial.astype(np.float32))
+    np.testing.assert_array_equal(batch["done"], serial % 2 == 0)
+    np.testing.assert_array_equal(batch["action"][..., 0], batch["round"].astype(np.float32))
+    assert batch["done"].dtype == bool and batch["obs"].dtype == np.float32
+
+
+def rng(seed=0):
+    return np.random.default_rng(seed)
+
+
+def fill_rounds(buf, rounds=4, trajs_per_round=3, T=10, task=0, feeder=None):
+    """start_collection + `trajs_per_round` inference trajectories per round; round ids 1..rounds."""
+    feeder = feeder or Feeder(buf)
+    for r in range(1, rounds + 1):
+        buf.start_collection(task)
+        for _ in range(trajs_per_round):
+            feeder.add(task, T, round_id=r)
+    return feeder
+
+
+# ---------------------------------------------------------------------------------------------
+# The memory window
+# ---------------------------------------------------------------------------------------------
+
+
+def test_short_memory_only_samples_current_round():
+    """short: after each start_collection, sample_context/sample_trajectories see only that round's data."""
+    buf = MultiTaskBuffer(1, memory="short")
+    feeder = Feeder(buf)
+    for r in range(1, 6):
+        buf.start_collection(0)
+        for _ in range(3):
+            feeder.add(0, T=10, round_id=r)
+        context = buf.sample_context(0, 500, rng(r))
+        trajs = buf.sample_trajectories(0, 30, rng(r))
+        assert set(context["round"].tolist()) == {r}
+        assert set(trajs["round"].ravel().tolist()) == {r}
+        assert trajs["obs"].shape == (30, 10, 3) and trajs["reward"].shape == (30, 10)
+        assert_rows_consistent(context)
+        assert_rows_consistent(trajs)
+        assert buf.num_inference_transitions(0) == 3 * 10  # the last round's size
+        assert buf.num_transitions(0) == r * 3 * 10  # the RL buffer keeps everything
+
+
+def test_long_memory_samples_old_rounds():
+    """long: the window holds every inference trajectory ever stored, so old rounds appear in samples."""
+    buf = MultiTaskBuffer(1, memory="long")
+    feeder = Feeder(buf)
+    for r in range(1, 6):
+        buf.start_collection(0)
+        for _ in range(3):
+            feeder.add(0, T=10, round_id=r)
+        assert buf.num_inference_transitions(0) == r * 3 * 10  # grows with every round
+        assert set(buf.sample_context(0, 2000, rng(r))["round"].tolist()) == set(range(1, r + 1))
+        assert set(buf.sample_trajectories(0, 300, rng(r))["round"].ravel().tolist()) == set(range(1, r + 1))
+
+
+def test_short_memory_window_empty_right_after_start_collection():
+    """short: start_collection empties the window until new inference data arrives; RL data stays."""
+    buf = MultiTaskBuffer(1, memory="short")
+    fill_rounds(buf, rounds=2)
+    buf.start_collection(0)
+    assert buf.num_inference_transitions(0) == 0
+    assert buf.num_transitions(0) == 60
+    with pytest.raises(ValueError, match="inference window is empty"):
+        buf.sample_context(0, 8, rng())
+    with pytest.raises(ValueError, match="inference window is empty"):
+        buf.sample_trajectories(0, 2, rng())
+    assert len(buf.sample_transitions(0, 8, rng())["serial"]) == 8
+
+
+def test_sample_transitions_identical_in_both_modes():
+    """RL sampler: same data and the same rng seed give identical arrays in long and short mode."""
+    buffers = {mode: MultiTaskBuffer(2, memory=mode) for mode in ("long", "short")}
+    for buf in buffers.values():
+        feeder = Feeder(buf)
+        for task in (0, 1):
+            fill_rounds(buf, rounds=3, task=task, feeder=feeder)
+            feeder.add(task, T=10, round_id=9, for_inference=False)
+    for task in (0, 1):
+        long_batch = buffers["long"].sample_transitions(task, 1000, rng(42))
+        short_batch = buffers["short"].sample_transitions(task, 1000, rng(42))
+        assert long_batch.keys() == short_batch.keys()
+        for key in long_batch:
+            np.testing.assert_array_equal(long_batch[key], short_batch[key])
+        # it covers all rounds and RL-only data in the short mode too
+        assert set(short_batch["round"].tolist()) == {1, 2, 3, 9}
+        assert buffers["long"].num_transitions(task) == buffers["short"].num_transitions(task) == 100
+
+
+@pytest.mark.parametrize("memory", ["long", "short"])
+def test_rl_only_data_never_reaches_inference(memory):
+    """for_inference=False: never in sample_context/sample_trajectories (either mode), but in sample_transitions."""
+    buf = MultiTaskBuffer(1, memory=memory)
+    feeder = Feeder(buf)
+    for r in range(1, 4):
+        buf.start_collection(0)
+        feeder.add(0, T=10, round_id=r, for_inference=True)
+        feeder.add(0, T=10, round_id=r, for_inference=False)
+        feeder.add(0, T=10, round_id=r, for_inference=False)
+        assert set(buf.sample_context(0, 1000, rng(r))["kind"].tolist()) == {1}
+        assert set(buf.sample_trajectories(0, 100, rng(r))["kind"].ravel().tolist()) == {1}
+        assert set(buf.sample_transitions(0, 1000, rng(r))["kind"].tolist()) == {0, 1}
+        assert buf.num_inference_transitions(0) == (10 if memory == "short" else 10 * r)
+
+
+@pytest.mark.parametrize("memory", ["long", "short"])
+def test_window_of_only_rl_data_is_empty(memory):
+    """for_inference=False only: the inference window is empty (clear error), the RL sampler works."""
+    buf = MultiTaskBuffer(1, memory=memory)
+    buf.start_collection(0)
+    Feeder(buf).add(0, T=10, for_inference=False)
+    assert buf.num_inference_transitions(0) == 0
+    with pytest.raises(ValueError, match="window is empty"):
+        buf.sample_context(0, 4, rng())
+    assert buf.sample_transitions(0, 4, rng())["kind"].tolist() == [0, 0, 0, 0]
+
+
+@pytest.mark.parametrize("memory", ["long", "short"])
+def test_per_task_isolation(memory):
+    """Tasks are independent: samples of task k only hold task k; start_collection of one task leaves the others alone."""
+    buf = MultiTaskBuffer(3, memory=memory)
+    feeder = Feeder(buf)
+    for task in range(3):
+        buf.start_collection(task)
+        for _ in range(task + 1):
+            feeder.add(task, T=10, round_id=task + 1)
+    buf.start_collection(0)  # task 0 starts a new round; tasks 1 and 2 must be unaffected
+    for task in (1, 2):
+        assert buf.num_transitions(task) == buf.num_inference_transitions(task) == 10 * (task + 1)
+        for batch in (buf.sample_context(task, 200, rng()), buf.sample_transitions(task, 200, rng()),
+                      buf.sample_trajectories(task, 20, rng())):
+            assert set(batch["task"].ravel().tolist()) == {task}
+    assert buf.num_inference_transitions(0) == (0 if memory == "short" else 10)
+    assert set(buf.sample_transitions(0, 100, rng())["task"].tolist()) == {0}
+
+
+def test_sample_context_in_collection_order():
+    """sample_context returns its transitions in collection order (non-decreasing serial), across rounds."""
+    buf = MultiTaskBuffer(1, memory="long")
+    fill_rounds(buf, rounds=5, trajs_per_round=4, T=25)
+    for seed in range(5):
+        serial = buf.sample_context(0, 256, rng(seed))["serial"]
+        assert np.all(np.diff(serial) >= 0)
+        assert len(np.unique(serial)) > 100  # a real sample, not one repeated transition
+
+
+def test_same_seeded_generator_same_batch():
+    """The same seeded numpy Generator gives the same batch from every sampler; another seed differs."""
+    buf = MultiTaskBuffer(1, memory="long")
+    fill_rounds(buf, rounds=3, trajs_per_round=4, T=10)
+    for sample, n in ((buf.sample_transitions, 64), (buf.sample_context, 64), (buf.sample_trajectories, 8)):
+        a, b, c = sample(0, n, rng(5)), sample(0, n, rng(5)), sample(0, n, rng(6))
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+        assert not np.array_equal(a["serial"], c["serial"])
+
+
+def test_sample_trajectories_are_whole_and_contiguous():
+    """sample_trajectories returns whole stored trajectories: [n, T, ...], consecutive serials from a trajectory start."""
+    buf = MultiTaskBuffer(1, memory="long")
+    fill_rounds(buf, rounds=2, trajs_per_round=3, T=7)
+    batch = buf.sample_trajectories(0, 50, rng())
+    assert batch["obs"].shape == (50, 7, 3) and batch["done"].shape == (50, 7)
+    np.testing.assert_array_equal(batch["serial"], batch["serial"][:, :1] + np.arange(7))
+    assert np.all(batch["serial"][:, 0] % 7 == 0)
+    assert_rows_consistent(batch)
+
+
+# ---------------------------------------------------------------------------------------------
+# Capacity, FIFO eviction and growth
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("memory", ["long", "short"])
+def test_fifo_eviction_at_capacity(memory):
+    """FIFO: at capacity the oldest transitions leave the RL sampler; a partly evicted trajectory leaves the window."""
+    buf = MultiTaskBuffer(1, memory=memory, capacity=100)
+    feeder = Feeder(buf)
+    buf.start_collection(0)
+    for _ in range(5):  # trajectories with serials [0,30) [30,60) [60,90) [90,120) [120,150)
+        feeder.add(0, T=30)
+    assert buf.num_transitions(0) == 100
+    rl = buf.sample_transitions(0, 60_000, rng())
+    assert set(rl["serial"].tolist()) == set(range(50, 150))  # exactly the newest 100, nothing older
+    counts = np.bincount(rl["serial"] - 50)  # uniform: ~600 each (sd ~24)
+    assert counts.min() > 450 and counts.max() < 750
+    assert_rows_consistent(rl)
+    # trajectory [30, 60) is only partly stored (50..59): not in the inference window any more
+    assert buf.num_inference_transitions(0) == 90
+    context = buf.sample_context(0, 60_000, rng())
+    assert set(context["serial"].tolist()) == set(range(60, 150))
+    counts = np.bincount(context["serial"] - 60)  # uniform over the window: ~667 each (sd ~26)
+    assert counts.min() > 500 and counts.max() < 830
+    assert np.all(np.diff(context["serial"]) >= 0)  # collection order survives the ring wrap
+    trajs = buf.sample_trajectories(0, 300, rng())
+    assert set(trajs["serial"][:, 0].tolist()) == {60, 90, 120}
+    assert_rows_consistent(context)
+    assert_rows_consistent(trajs)
+
+
+def test_fifo_eviction_after_growth():
+    """Growth then wrap: with capacity 3000 (arrays start at 1024 and double), 20 x 200 transitions keep the newest 3000."""
+    buf = MultiTaskBuffer(1, memory="long", capacity=3000)
+    feeder = Feeder(buf)
+    for _ in range(20):
+        feeder.add(0, T=200)
+        assert buf.num_transitions(0) == min(feeder.serial[0], 3000)
+    rl = buf.sample_transitions(0, 200_000, rng())
+    assert set(rl["serial"].tolist()) == set(range(1000, 4000))
+    assert_rows_consistent(rl)
+    assert buf.num_inference_transitions(0) == 3000  # trajectory boundaries coincide with the FIFO edge
+    trajs = buf.sample_trajectories(0, 500, rng())
+    assert set(trajs["serial"][:, 0].tolist()) == set(range(1000, 4000, 200))
+    assert_rows_consistent(trajs)
+
+
+def test_geometric_growth_keeps_data():
+    """Geometric growth: every transition survives many adds (4 x 256 fill the first 1024 slots exactly,
+    then 300 x 37: 12,124 transitions, several array doublings)."""
+    buf = MultiTaskBuffer(1, memory="long", capacity=100_000)
+    feeder = Feeder(buf)
+    lengths = [256] * 4 + [37] * 300
+    for i, T in enumerate(lengths):
+        feeder.add(0, T=T, round_id=i % 4)
+        if i % 50 == 0:
+            allocated = len(buf.tasks[0].arrays["obs"])  # light look inside: preallocated, grown by doubling
+            assert feeder.serial[0] <= allocated <= max(1024, 2 * feeder.serial[0])
+    total = sum(lengths)
+    assert buf.num_transitions(0) == buf.num_inference_transitions(0) == total
+    rl = buf.sample_transitions(0, 400_000, rng())
+    assert set(rl["serial"].tolist()) == set(range(total))
+    assert_rows_consistent(rl)
+    context = buf.sample_context(0, 400_000, rng(1))
+    assert len(np.unique(context["serial"])) == total
+    assert_rows_consistent(context)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input
+# ---------------------------------------------------------------------------------------------
+
+
+def test_bad_memory_mode_and_sizes():
+    """Constructor: unknown memory mode or non-positive sizes raise ValueError saying so."""
+    with pytest.raises(ValueError, match="unknown memory mode 'medium'"):
+        MultiTaskBuffer(2, memory="medium")
+    with pytest.raises(ValueError, match="must be positive"):
+        MultiTaskBuffer(0)
+    with pytest.raises(ValueError, match="must be positive"):
+        MultiTaskBuffer(2, capacity=0)
+
+
+def test_mismatched_keys_and_shapes():
+    """add_trajectory: keys or per-step shapes differing from the task's first trajectory raise ValueError."""
+    buf = MultiTaskBuffer(2)
+    buf.add_trajectory(0, make_traj(5))
+    missing = make_traj(5)
+    del missing["done"]
+    with pytest.raises(ValueError, match="do not match"):
+        buf.add_trajectory(0, missing)
+    extra = dict(make_traj(5), belief=np.zeros((5, 10)))
+    with pytest.raises(ValueError, match="do not match"):
+        buf.add_trajectory(0, extra)
+    wrong_shape = dict(make_traj(5), obs=np.zeros((5, 4), np.float32))
+    with pytest.raises(ValueError, match=r"keys/shapes .*\(4,\).*do not match"):
+        buf.add_trajectory(0, wrong_shape)
+    # another task has its own (still unset) layout
+    buf.add_trajectory(1, wrong_shape)
+    assert buf.num_transitions(1) == 5 and buf.num_transitions(0) == 5
+
+
+def test_unequal_or_empty_first_dims():
+    """add_trajectory: arrays with unequal or zero first dims, scalars, non-dicts, over-capacity raise ValueError."""
+    buf = MultiTaskBuffer(1, capacity=50)
+    with pytest.raises(ValueError, match="same non-zero first dim"):
+        buf.add_trajectory(0, dict(make_traj(5), reward=np.zeros(4)))
+    with pytest.raises(ValueError, match="same non-zero first dim"):
+        buf.add_trajectory(0, make_traj(0))
+    with pytest.raises(ValueError, match="same non-zero first dim"):
+        buf.add_trajectory(0, {"obs": np.float32(1.0)})
+    with pytest.raises(ValueError, match="non-empty dict"):
+        buf.add_trajectory(0, {})
+    with pytest.raises(ValueError, match="non-empty dict"):
+        buf.add_trajectory(0, [np.zeros(3)])
+    with pytest.raises(ValueError, match="exceeds the capacity 50"):
+        buf.add_trajectory(0, make_traj(51))
+    assert buf.num_transitions(0) == 0  # nothing half-added
+
+
+def test_empty_buffer_sampling():
+    """Sampling a task with no data raises ValueError saying what is empty."""
+    buf = MultiTaskBuffer(2, memory="long")
+    with pytest.raises(ValueError, match="no stored transitions"):
+        buf.sample_transitions(0, 4, rng())
+    with pytest.raises(ValueError, match="long-memory inference window is empty"):
+        buf.sample_context(0, 4, rng())
+    with pytest.raises(ValueError, match="long-memory inference window is empty"):
+        buf.sample_trajectories(1, 4, rng())
+
+
+@pytest.mark.parametrize("task", [-1, 3, 100])
+def test_bad_task_index(task):
+    """Every method rejects a task index outside [0, num_tasks) with ValueError."""
+    buf = MultiTaskBuffer(3)
+    buf.add_trajectory(0, make_traj(5))
+    calls = [
+        lambda: buf.start_collection(task),
+        lambda: buf.add_trajectory(task, make_traj(5)),
+        lambda: buf.sample_transitions(task, 4, rng()),
+        lambda: buf.sample_context(task, 4, rng()),
+        lambda: buf.sample_trajectories(task, 4, rng()),
+        lambda: buf.num_transitions(task),
+        lambda: buf.num_inference_transitions(task),
+    ]
+    for call in calls:
+        with pytest.raises(ValueError, match=rf"task index {task} out of range \[0, 3\)"):
+            call()
+
+
+@pytest.mark.parametrize("n", [0, -5, 2.5, None, "8"])
+def test_bad_batch_size(n):
+    """Samplers reject a batch size that is not a positive integer with ValueError."""
+    buf = MultiTaskBuffer(1)
+    buf.add_trajectory(0, make_traj(5))
+    for sample in (buf.sample_transitions, buf.sample_context, buf.sample_trajectories):
+        with pytest.raises(ValueError, match="batch size must be a positive integer"):
+            sample(0, n, rng())
+
+
+def test_numpy_integer_batch_size_and_task():
+    """numpy integers are accepted as batch size and task index (e.g. from rng.integers)."""
+    buf = MultiTaskBuffer(2)
+    buf.add_trajectory(1, make_traj(5))
+    task, n = np.int64(1), np.int64(3)
+    assert buf.sample_transitions(task, n, rng())["obs"].shape == (3, 3)
+    assert buf.sample_context(task, n, rng())["obs"].shape == (3, 3)
+    assert buf.sample_trajectories(task, n, rng())["obs"].shape == (3, 5, 3)
+
+
+def test_unequal_trajectory_lengths_in_window():
+    """sample_trajectories needs equal-length trajectories in the window; otherwise a clear ValueError."""
+    buf = MultiTaskBuffer(1, memory="long")
+    buf.add_trajectory(0, make_traj(5))
+    buf.add_trajectory(0, make_traj(6))
+    with pytest.raises(ValueError, match="different lengths"):
+        buf.sample_trajectories(0, 2, rng())
+    assert buf.sample_context(0, 10, rng())["obs"].shape == (10, 3)  # transitions are fine

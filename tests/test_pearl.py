@@ -1,0 +1,140 @@
+"""pearl.py: the posterior and KL formulas, and tiny in-process runs that write complete run folders."""
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import pearl  # noqa: E402
+from envs import ENV_NAMES  # noqa: E402
+
+TINY = ["--iterations", "2", "--updates-per-iter", "3", "--tasks-per-iter", "2", "--meta-batch", "2",
+        "--batch-size", "8", "--context-size", "8", "--hidden", "16", "--encoder-hidden", "16",
+        "--eval-every", "1", "--final-runs", "2", "--initial-episodes", "1", "--threads", "1"]
+OBS_DIM = {"point": 2, "point-dense": 2, "cheetah": 17, "ant": 29}
+HORIZON = {"point": 60, "point-dense": 60, "cheetah": 200, "ant": 200}
+
+
+def read_progress(run_dir):
+    with open(run_dir / "progress.csv") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory):
+    """One tiny run per env (shared by the tests below)."""
+    out = tmp_path_factory.mktemp("runs")
+    return {env: pearl.main(TINY + ["--env", env, "--out", str(out)]) for env in ENV_NAMES}
+
+
+def test_product_of_gaussians_matches_closed_form():
+    mus = torch.tensor([[[1.0, -2.0], [3.0, 0.0]]])
+    variances = torch.tensor([[[1.0, 4.0], [3.0, 4.0]]])
+    mu, var = pearl.product_of_gaussians(mus, variances)
+    # 1/var = 1/1 + 1/3 = 4/3 -> var = 0.75; mu = 0.75 * (1/1 + 3/3) = 1.5. Second dim: var 2, mu -1.
+    torch.testing.assert_close(var, torch.tensor([[0.75, 2.0]]))
+    torch.testing.assert_close(mu, torch.tensor([[1.5, -1.0]]))
+
+
+def test_product_of_one_gaussian_is_itself():
+    mu, var = pearl.product_of_gaussians(torch.tensor([[[0.3, -0.7]]]), torch.tensor([[[0.5, 2.0]]]))
+    torch.testing.assert_close(mu, torch.tensor([[0.3, -0.7]]))
+    torch.testing.assert_close(var, torch.tensor([[0.5, 2.0]]))
+
+
+def test_kl_to_standard_normal_matches_closed_form():
+    mu, var = torch.tensor([[1.0, -0.5]]), torch.tensor([[2.0, 0.25]])
+    expected = sum(0.5 * (v + m * m - 1 - math.log(v)) for m, v in [(1.0, 2.0), (-0.5, 0.25)])
+    torch.testing.assert_close(pearl.kl_to_standard_normal(mu, var), torch.tensor([expected]))
+    assert pearl.kl_to_standard_normal(torch.zeros(1, 5), torch.ones(1, 5)).item() == 0.0
+
+
+@pytest.mark.parametrize("env", ENV_NAMES)
+def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
+    run_dir = tiny_runs[env]
+    assert run_dir.name.startswith(f"{env}__pearl__short__s0__")
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["env"] == env and config["algo"] == "pearl" and config["alpha"] > 0
+    assert {"torch", "numpy", "gymnasium", "mujoco"} <= set(config["versions"])
+
+    rows = read_progress(run_dir)
+    assert len(rows) == 2
+    for column in ["iteration", "env_steps", "updates", "wall_time_s", "q_loss", "actor_loss", "kl"]:
+        assert all(math.isfinite(float(row[column])) for row in rows), column
+    for e in range(1, 6):
+        assert all(math.isfinite(float(row[f"eval_return_ep{e}"])) for row in rows)
+        assert all(math.isfinite(float(row[f"eval_success_ep{e}"])) for row in rows)
+    assert [int(r["updates"]) for r in rows] == [3, 6]
+
+    result = np.load(run_dir / "adaptation.npz")
+    tasks, runs, episodes, latent = 20, 2, 5, 5
+    assert result["returns"].shape == (tasks, runs, episodes)
+    assert result["success"].shape == (tasks, runs, episodes)
+    assert result["latents"].shape == (tasks, runs, latent)
+    assert result["tasks"].shape == (tasks, 1 if env == "cheetah" else 2)
+    assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
+    assert all(np.isfinite(result[key]).all() for key in result.files)
+    checkpoint = torch.load(run_dir / "model.pt", weights_only=False)
+    assert checkpoint["model"]["actor.net.0.weight"].shape[1] == OBS_DIM[env] + latent
+
+
+def test_eval_only_reproduces_stored_adaptation(tiny_runs):
+    run_dir = tiny_runs["point"]
+    stored = np.load(run_dir / "adaptation.npz")
+    again = pearl.main(["--eval-only", str(run_dir / "model.pt"), "--final-runs", "2"])
+    np.testing.assert_array_equal(again["returns"], stored["returns"])
+    np.testing.assert_array_equal(again["latents"], stored["latents"])
+
+
+def test_eval_only_rejects_missing_and_mismatched_checkpoints(tiny_runs, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        pearl.main(["--eval-only", str(tmp_path / "nope.pt")])
+    assert exit_info.value.code == 2 and "does not exist" in capsys.readouterr().err
+
+    checkpoint = torch.load(tiny_runs["point"] / "model.pt", weights_only=False)
+    checkpoint["config"]["hidden"] = 32  # the stored weights are 16 wide
+    torch.save(checkpoint, tmp_path / "bad.pt")
+    with pytest.raises(SystemExit) as exit_info:
+        pearl.main(["--eval-only", str(tmp_path / "bad.pt")])
+    assert exit_info.value.code == 2 and "does not match" in capsys.readouterr().err
+
+    torch.save({"algo": "varibad", "config": {}, "model": {}}, tmp_path / "other.pt")
+    with pytest.raises(SystemExit):
+        pearl.main(["--eval-only", str(tmp_path / "other.pt")])
+    assert "not a pearl.py checkpoint" in capsys.readouterr().err
+
+
+def test_same_seed_gives_identical_progress(tiny_runs, tmp_path):
+    again = pearl.main(TINY + ["--env", "point", "--out", str(tmp_path)])
+    first, second = read_progress(tiny_runs["point"]), read_progress(again)
+    for row_a, row_b in zip(first, second):
+        row_a.pop("wall_time_s"), row_b.pop("wall_time_s")
+        assert row_a == row_b
+
+
+def test_bad_arguments_exit_with_usage_error(capsys):
+    for argv in (["--env", "moon"], ["--memory", "medium"], ["--iterations", "0"], ["--alpha", "-1"]):
+        with pytest.raises(SystemExit) as exit_info:
+            pearl.main(argv)
+        assert exit_info.value.code == 2
+    assert "usage" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("memory", ["short", "long"])
+def test_memory_mode_sets_the_inference_window(tmp_path, memory):
+    """Short: the window never holds more than one collection round of a task (2 episodes x 60 steps).
+    Long: it keeps older rounds too, so it grows past that as tasks are revisited."""
+    argv = TINY + ["--env", "point", "--memory", memory, "--out", str(tmp_path), "--iterations", "4",
+                   "--tasks-per-iter", "40", "--updates-per-iter", "1", "--eval-every", "100", "--final-runs", "1"]
+    window = [int(row["context_window_max"]) for row in read_progress(pearl.main(argv))]
+    one_round = 2 * 60  # one prior + one posterior episode are inference data; the RL-only one is not
+    if memory == "short":
+        assert max(window) <= one_round
+    else:
+        assert window == sorted(window) and window[-1] > one_round + 60

@@ -1,0 +1,499 @@
+"""Off-policy VariBAD (Zintgraf et al., 2020; Dorfman et al., 2021 "BOReL"): SAC on a VAE belief.
+
+    python varibad.py --memory long --env cheetah
+
+A GRU encoder turns the history (a, r, s') into a belief q(z | tau_:t) that is carried across the
+episodes of a BAMDP rollout; a reward decoder trains it through the ELBO; SAC acts on s + belief. The
+memory strategy (SPEC section 3) acts only inside `MultiTaskBuffer`: with `--memory short` the VAE
+trains on a task's latest rollouts, with `--memory long` on its whole history. The RL batch is the same
+in both modes. The file reads top to bottom like pearl.py: arguments, networks, losses, data
+collection, evaluation, training loop.
+"""
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import gymnasium
+import mujoco
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from buffers import MultiTaskBuffer
+from envs import ENV_NAMES, make_env
+
+# Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
+ENV_DEFAULTS = {
+    "point": dict(iterations=150, alpha=0.05, rl_updates_per_iter=250, vae_updates_per_iter=25, tasks_per_iter=5),
+    "point-dense": dict(iterations=100, alpha=0.1, rl_updates_per_iter=250, vae_updates_per_iter=25, tasks_per_iter=5),
+    "cheetah": dict(iterations=60, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25, tasks_per_iter=3),
+    "ant": dict(iterations=60, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25, tasks_per_iter=3),
+}
+
+
+def positive_int(text):
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def positive_float(text):
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", choices=ENV_NAMES, default="point")
+    p.add_argument("--memory", choices=("long", "short"), default="long")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--iterations", type=positive_int, help="training iterations (per-env default)")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
+    p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads (1 for parallel runs)")
+    p.add_argument("--out", default="runs", help="parent folder of the run folder")
+    p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test from a model.pt")
+    # Model
+    p.add_argument("--latent-dim", type=positive_int, default=5)
+    p.add_argument("--hidden", type=positive_int, default=128, help="width of the SAC networks")
+    p.add_argument("--encoder-hidden", type=positive_int, default=128, help="GRU hidden size")
+    # SAC and the ELBO
+    p.add_argument("--lr", type=positive_float, default=3e-4)
+    p.add_argument("--vae-lr", type=positive_float, default=1e-3)
+    p.add_argument("--gamma", type=positive_float, default=0.99)
+    p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
+    p.add_argument("--alpha", type=positive_float, help="entropy temperature (per-env default)")
+    p.add_argument("--autotune", action="store_true", help="learn alpha towards entropy -act_dim")
+    p.add_argument("--kl-weight", type=float, default=0.1, help="weight of KL(q_t || q_t-1) in the ELBO")
+    p.add_argument("--elbo-terms", type=int, default=20, help="belief steps t decoded per rollout (0: all)")
+    # Data collection and updates, per iteration
+    p.add_argument("--episodes-per-task", type=positive_int, default=2, help="episodes of one BAMDP rollout")
+    p.add_argument("--tasks-per-iter", type=positive_int)
+    p.add_argument("--rl-updates-per-iter", type=positive_int)
+    p.add_argument("--vae-updates-per-iter", type=positive_int)
+    p.add_argument("--meta-batch", type=positive_int, default=8, help="tasks per SAC step")
+    p.add_argument("--batch-size", type=positive_int, default=128, help="RL transitions per task")
+    p.add_argument("--vae-batch", type=positive_int, default=16, help="rollouts per VAE step")
+    p.add_argument("--buffer-capacity", type=positive_int, default=100_000, help="transitions per task")
+    # Evaluation
+    p.add_argument("--eval-every", type=positive_int, default=10)
+    p.add_argument("--eval-runs", type=positive_int, default=1)
+    p.add_argument("--eval-episodes", type=positive_int, default=5)
+    p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 4, "
+                   "paper 40; with --eval-only the checkpoint's)")
+    args = p.parse_args(argv)
+    if args.final_runs is None and not args.eval_only:
+        args.final_runs = 4
+    for key, value in ENV_DEFAULTS[args.env].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if not 0 < args.gamma <= 1 or not 0 < args.tau <= 1 or args.kl_weight < 0 or args.elbo_terms < 0:
+        p.error("need 0 < gamma <= 1, 0 < tau <= 1, kl-weight >= 0 and elbo-terms >= 0")
+    if args.device == "auto":
+        args.device = "cuda" if torch.cuda.is_available() else "cpu"
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda requested but CUDA is not available")
+    return p, args
+
+
+# ----------------------------------------------------------------------------- networks
+def mlp(in_dim, hidden, out_dim, layers=2):
+    dims = [in_dim] + ([hidden] * layers if isinstance(hidden, int) else list(hidden))
+    modules = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        modules += [nn.Linear(a, b), nn.ReLU()]
+    return nn.Sequential(*modules, nn.Linear(dims[-1], out_dim))
+
+
+class BeliefEncoder(nn.Module):
+    """q(z | tau_:t): embeddings of (a, r, s') -> GRU -> (mu_t, log var_t). The prior q_0 is the zero hidden state."""
+
+    def __init__(self, obs_dim, act_dim, hidden, latent_dim):
+        super().__init__()
+        self.latent_dim, self.hidden_size = latent_dim, hidden
+        self.embed_action, self.embed_reward = nn.Linear(act_dim, 16), nn.Linear(1, 16)
+        self.embed_state = nn.Linear(obs_dim, 32)
+        self.gru = nn.GRU(16 + 16 + 32, hidden, batch_first=True)
+        self.head = nn.Linear(hidden, 2 * latent_dim)
+
+    def embed(self, action, reward, next_obs):
+        parts = [self.embed_action(action), self.embed_reward(reward[..., None]), self.embed_state(next_obs)]
+        return F.relu(torch.cat(parts, -1))
+
+    def belief(self, hidden):
+        """(mu, log var) concatenated: the belief that SAC sees."""
+        return self.head(hidden)
+
+    def step(self, hidden, action, reward, next_obs):
+        """One Bayes-filter step: hidden [n, H] -> new hidden [n, H] after one transition per row."""
+        out, _ = self.gru(self.embed(action, reward, next_obs)[:, None], hidden[None])
+        return out[:, 0]
+
+    def forward(self, action, reward, next_obs):
+        """Beliefs of whole rollouts [B, T, ...] at t = 0..T (t = 0 is the prior): [B, T + 1, 2 * latent]."""
+        out, _ = self.gru(self.embed(action, reward, next_obs))
+        hidden = torch.cat([torch.zeros_like(out[:, :1]), out], 1)
+        return self.belief(hidden)
+
+
+class RewardDecoder(nn.Module):
+    """r_hat(z, s, a, s') (MLP 64-32): what the belief must predict about every step of the rollout."""
+
+    def __init__(self, obs_dim, act_dim, latent_dim):
+        super().__init__()
+        self.net = mlp(latent_dim + 2 * obs_dim + act_dim, (64, 32), 1)
+
+    def forward(self, z, obs, action, next_obs):
+        return self.net(torch.cat([z, obs, action, next_obs], -1)).squeeze(-1)
+
+
+def gaussian_kl(mu_q, logvar_q, mu_p, logvar_p):
+    """KL(N(mu_q, diag e^logvar_q) || N(mu_p, diag e^logvar_p)), summed over the last dim."""
+    return 0.5 * torch.sum(logvar_p - logvar_q + (logvar_q.exp() + (mu_q - mu_p) ** 2) / logvar_p.exp() - 1, -1)
+
+
+class Actor(nn.Module):
+    """Tanh-Gaussian policy pi(a | s, belief)."""
+
+    def __init__(self, in_dim, hidden, act_dim):
+        super().__init__()
+        self.net = mlp(in_dim, hidden, 2 * act_dim)
+
+    def forward(self, x, deterministic=False):
+        mean, log_std = self.net(x).chunk(2, dim=-1)
+        if deterministic:
+            return torch.tanh(mean), None
+        std = log_std.clamp(-20, 2).exp()
+        u = mean + std * torch.randn_like(mean)
+        action = torch.tanh(u)
+        # log N(u; mean, std) minus the tanh change of variables (SAC appendix C)
+        log_prob = (-0.5 * ((u - mean) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - torch.log(1 - action.pow(2) + 1e-6).sum(-1)
+        return action, log_prob
+
+
+class Critic(nn.Module):
+    """Twin Q(s, belief, a)."""
+
+    def __init__(self, in_dim, hidden):
+        super().__init__()
+        self.q1, self.q2 = mlp(in_dim, hidden, 1), mlp(in_dim, hidden, 1)
+
+    def forward(self, x):
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_dim, act_dim, args):
+        super().__init__()
+        belief_dim = 2 * args.latent_dim
+        self.encoder = BeliefEncoder(obs_dim, act_dim, args.encoder_hidden, args.latent_dim)
+        self.decoder = RewardDecoder(obs_dim, act_dim, args.latent_dim)
+        self.actor = Actor(obs_dim + belief_dim, args.hidden, act_dim)
+        self.critic = Critic(obs_dim + belief_dim + act_dim, args.hidden)
+        self.critic_target = Critic(obs_dim + belief_dim + act_dim, args.hidden)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(args.alpha)))
+
+
+def as_tensors(batch, device):
+    return {k: torch.as_tensor(v, dtype=torch.float32, device=device) for k, v in batch.items()}
+
+
+# ----------------------------------------------------------------------------- losses
+def elbo_loss(agent, rollouts, elbo_terms, kl_weight, rng):
+    """Negative ELBO of whole rollouts [B, T, ...] (VariBAD eq. 10).
+
+    For each belief step t in 0..T (or a random subset of `elbo_terms` of them), z_t ~ q_t decodes all
+    T rewards of the rollout, past and future; KL(q_t || q_t-1) keeps consecutive beliefs close, q_-1 = N(0, I)."""
+    belief = agent.encoder(rollouts["action"], rollouts["reward"], rollouts["next_obs"])
+    mu, logvar = belief.chunk(2, -1)  # [B, T + 1, latent]
+    batch, horizon = rollouts["reward"].shape
+    terms = np.arange(horizon + 1)
+    if 0 < elbo_terms < horizon + 1:
+        terms = np.sort(rng.choice(horizon + 1, size=elbo_terms, replace=False))
+    z = mu[:, terms] + (0.5 * logvar[:, terms]).exp() * torch.randn_like(mu[:, terms])  # [B, K, latent]
+    expand = lambda x: x[:, None].expand(batch, len(terms), *x.shape[1:])  # noqa: E731  [B, K, T, ...]
+    z_per_step = z[:, :, None].expand(batch, len(terms), horizon, z.shape[-1])
+    predicted = agent.decoder(z_per_step, expand(rollouts["obs"]), expand(rollouts["action"]),
+                              expand(rollouts["next_obs"]))
+    reconstruction = ((predicted - expand(rollouts["reward"])) ** 2).mean(-1)  # [B, K]
+    previous_mu = torch.cat([torch.zeros_like(mu[:, :1]), mu[:, :-1]], 1)
+    previous_logvar = torch.cat([torch.zeros_like(logvar[:, :1]), logvar[:, :-1]], 1)
+    kl = gaussian_kl(mu, logvar, previous_mu, previous_logvar)[:, terms]  # [B, K]
+    return (reconstruction + kl_weight * kl).mean(), reconstruction.mean(), kl.mean()
+
+
+def sac_update(agent, optimizers, buffer, args, rng, target_entropy):
+    """One SAC step on s + stored belief for a meta-batch of train tasks (belief fixed: no RL gradient
+    reaches the encoder, as in VariBAD)."""
+    tasks = rng.choice(len(buffer.tasks), size=args.meta_batch, replace=False)
+    rl = [buffer.sample_transitions(t, args.batch_size, rng) for t in tasks]
+    rl = as_tensors({k: np.concatenate([b[k] for b in rl]) for k in rl[0]}, args.device)
+    alpha = agent.log_alpha.exp().detach()
+    state = torch.cat([rl["obs"], rl["belief"]], -1)
+    next_state = torch.cat([rl["next_obs"], rl["next_belief"]], -1)
+
+    # Critic: soft Bellman error; `done` (= terminated) is always 0, so we bootstrap at the time limit
+    # and across the episodes of a BAMDP rollout.
+    with torch.no_grad():
+        next_action, next_log_prob = agent.actor(next_state)
+        q1_next, q2_next = agent.critic_target(torch.cat([next_state, next_action], -1))
+        target = rl["reward"] + args.gamma * (1 - rl["done"]) * (torch.min(q1_next, q2_next) - alpha * next_log_prob)
+    q1, q2 = agent.critic(torch.cat([state, rl["action"]], -1))
+    q_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+    optimizers["critic"].zero_grad()
+    q_loss.backward()
+    optimizers["critic"].step()
+
+    action, log_prob = agent.actor(state)
+    q1_pi, q2_pi = agent.critic(torch.cat([state, action], -1))
+    actor_loss = (alpha * log_prob - torch.min(q1_pi, q2_pi)).mean()
+    optimizers["actor"].zero_grad()
+    actor_loss.backward()
+    optimizers["actor"].step()
+
+    if args.autotune:
+        alpha_loss = -(agent.log_alpha * (log_prob.detach() + target_entropy)).mean()
+        optimizers["alpha"].zero_grad()
+        alpha_loss.backward()
+        optimizers["alpha"].step()
+
+    with torch.no_grad():
+        for p, p_target in zip(agent.critic.parameters(), agent.critic_target.parameters()):
+            p_target.lerp_(p, args.tau)
+    return {"q_loss": q_loss.item(), "actor_loss": actor_loss.item(), "alpha": alpha.item()}
+
+
+def vae_update(agent, optimizer, buffer, args, rng):
+    """One ELBO step on whole BAMDP rollouts from the memory window of random train tasks."""
+    tasks = rng.integers(0, len(buffer.tasks), size=args.vae_batch)
+    rollouts = [buffer.sample_trajectories(t, 1, rng) for t in tasks]
+    rollouts = as_tensors({k: np.concatenate([r[k] for r in rollouts]) for k in rollouts[0]}, args.device)
+    loss, reconstruction, kl = elbo_loss(agent, rollouts, args.elbo_terms, args.kl_weight, rng)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return {"elbo_loss": loss.item(), "reward_mse": reconstruction.item(), "vae_kl": kl.item()}
+
+
+# ----------------------------------------------------------------------------- data collection
+@torch.no_grad()
+def rollout(agent, envs, num_episodes, device, deterministic=False, random_actions=False):
+    """A BAMDP rollout of `num_episodes` episodes in every env in lockstep; arrays [n_envs, E * H, ...].
+
+    The belief starts at the prior and is carried across the episodes; it is reset only here, when a
+    new rollout begins. Each transition stores the belief before and after it (BOReL's stale beliefs)."""
+    n = len(envs)
+    hidden = torch.zeros(n, agent.encoder.hidden_size, device=device)
+    belief = agent.encoder.belief(hidden)
+    keys = ("obs", "action", "reward", "next_obs", "done", "belief", "next_belief", "success", "position",
+            "speed_error")
+    steps = {key: [] for key in keys}
+    for _ in range(num_episodes):
+        obs = np.stack([env.reset()[0] for env in envs])
+        for _ in range(envs[0].max_episode_steps):
+            if random_actions:
+                action = torch.rand(n, envs[0].action_space.shape[0]) * 2 - 1
+            else:
+                action = agent.actor(torch.cat([torch.as_tensor(obs, device=device), belief], -1), deterministic)[0]
+            action = action.cpu().numpy()
+            results = [env.step(a) for env, a in zip(envs, action)]
+            next_obs = np.stack([r[0] for r in results])
+            reward = np.array([r[1] for r in results], np.float32)
+            hidden = agent.encoder.step(hidden, torch.as_tensor(action, device=device),
+                                        torch.as_tensor(reward, device=device), torch.as_tensor(next_obs, device=device))
+            next_belief = agent.encoder.belief(hidden)
+            infos = [r[4] for r in results]
+            steps["obs"].append(obs)
+            steps["action"].append(action)
+            steps["reward"].append(reward)
+            steps["next_obs"].append(next_obs)
+            steps["done"].append([r[2] for r in results])  # terminated: always False in our tasks
+            steps["belief"].append(belief.cpu().numpy())
+            steps["next_belief"].append(next_belief.cpu().numpy())
+            steps["success"].append([i["success"] for i in infos])
+            steps["position"].append([i["position"] for i in infos])
+            steps["speed_error"].append([abs(i.get("x_velocity", 0.0) - env.task[0]) for i, env in zip(infos, envs)])
+            obs, belief = next_obs, next_belief
+    return {key: np.asarray(value, np.float32).swapaxes(0, 1) for key, value in steps.items()}
+
+
+def collect(agent, envs, tasks, buffer, args, random_actions=False):
+    """One BAMDP rollout per task (one env each), stored as one trajectory."""
+    for env, task in zip(envs, tasks):
+        env.set_task(env.train_tasks[task])
+        buffer.start_collection(task)  # short memory forgets the task's older rollouts here
+    data = rollout(agent, envs[:len(tasks)], args.episodes_per_task, args.device, random_actions=random_actions)
+    for i, task in enumerate(tasks):
+        keys = ("obs", "action", "reward", "next_obs", "done", "belief", "next_belief")
+        buffer.add_trajectory(task, {k: data[k][i] for k in keys})
+    return len(tasks) * args.episodes_per_task * envs[0].max_episode_steps
+
+
+# ----------------------------------------------------------------------------- evaluation
+def adaptation_test(agent, envs, num_tasks, num_episodes, device, env_name):
+    """Meta-test (SPEC section 6): one rollout of `num_episodes` episodes from the prior belief, updated
+    every step and carried across all episodes. `envs` holds num_tasks x runs envs (task-major)."""
+    runs, horizon = len(envs) // num_tasks, envs[0].max_episode_steps
+    data = rollout(agent, envs, num_episodes, device, deterministic=True)
+    per_episode = lambda x: x.reshape(len(envs), num_episodes, horizon, *x.shape[2:])  # noqa: E731
+    if env_name == "cheetah":  # the cheetah's metric: mean |v - v*| over the episode's second half
+        success = per_episode(data["speed_error"])[:, :, horizon // 2:].mean(2)
+    else:
+        success = per_episode(data["success"]).max(2)
+    shape = (num_tasks, runs, num_episodes)
+    return {
+        "returns": per_episode(data["reward"]).sum(2).reshape(shape),
+        "success": success.reshape(shape),
+        "latents": data["next_belief"][:, -1, :agent.encoder.latent_dim].reshape(num_tasks, runs, -1),
+        "positions": per_episode(data["position"]).reshape(shape + (horizon, 2)),
+    }
+
+
+def make_test_envs(args, runs, seed):
+    """One env per (test task, run), each seeded so that an evaluation is reproducible."""
+    envs = []
+    for task_index in range(20):
+        for run in range(runs):
+            env = make_env(args.env, seed=seed + 1000 * task_index + run)
+            env.set_task(env.test_tasks[task_index])
+            envs.append(env)
+    return envs
+
+
+def final_test(agent, args, run_dir, name="adaptation.npz"):
+    torch.manual_seed(args.seed + 999)
+    envs = make_test_envs(args, args.final_runs, seed=10_000 + args.seed)
+    result = adaptation_test(agent, envs, len(envs[0].test_tasks), args.eval_episodes, args.device, args.env)
+    result["tasks"] = envs[0].test_tasks
+    np.savez(run_dir / name, **result)
+    print("final adaptation, return per episode:", " ".join(f"{r:.2f}" for r in result["returns"].mean((0, 1))))
+    print("final adaptation, success per episode:", " ".join(f"{s:.3f}" for s in result["success"].mean((0, 1))))
+    return result
+
+
+# ----------------------------------------------------------------------------- run folder
+def make_run_dir(args):
+    stamp = int(time.time())
+    while True:
+        run_dir = Path(args.out) / f"{args.env}__varibad__{args.memory}__s{args.seed}__{stamp}"
+        try:
+            run_dir.mkdir(parents=True)  # never reuse a folder: another run's results stay intact
+            return run_dir
+        except FileExistsError:
+            stamp += 1
+
+
+def library_versions():
+    return {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
+            "mujoco": mujoco.__version__, "python": sys.version.split()[0]}
+
+
+def eval_only(parser, args):
+    path = Path(args.eval_only)
+    if not path.is_file():
+        parser.error(f"--eval-only: checkpoint file {path} does not exist")
+    checkpoint = torch.load(path, map_location=args.device, weights_only=False)
+    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != "varibad":
+        parser.error(f"--eval-only: {path} is not a varibad.py checkpoint (algo={checkpoint.get('algo')!r})")
+    saved = argparse.Namespace(**checkpoint["config"])
+    saved.device, saved.final_runs = args.device, args.final_runs or saved.final_runs
+    env = make_env(saved.env)
+    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved).to(args.device)
+    try:
+        agent.load_state_dict(checkpoint["model"])
+    except RuntimeError as error:
+        parser.error(f"--eval-only: {path} does not match the network built from its config: {error}")
+    return final_test(agent, saved, path.parent, name=f"adaptation_eval_{time.time_ns()}.npz")
+
+
+# ----------------------------------------------------------------------------- training loop
+def main(argv=None):
+    parser, args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.eval_only:
+        return eval_only(parser, args)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    run_dir = make_run_dir(args)
+    config = dict(vars(args), algo="varibad", versions=library_versions())
+    (run_dir / "config.json").write_text(json.dumps(config, indent=2))
+
+    envs = [make_env(args.env, seed=args.seed + i) for i in range(args.tasks_per_iter)]
+    train_tasks = envs[0].train_tasks
+    obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
+    agent = Agent(obs_dim, act_dim, args).to(args.device)
+    optimizers = {
+        "critic": torch.optim.Adam(agent.critic.parameters(), lr=args.lr),
+        "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
+        "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
+        "vae": torch.optim.Adam(list(agent.encoder.parameters()) + list(agent.decoder.parameters()), lr=args.vae_lr),
+    }
+    buffer = MultiTaskBuffer(len(train_tasks), memory=args.memory, capacity=args.buffer_capacity)
+    eval_envs = make_test_envs(args, args.eval_runs, seed=20_000 + args.seed)
+    target_entropy = -float(act_dim)
+
+    columns = ["iteration", "env_steps", "updates", "vae_updates", "wall_time_s", "q_loss", "actor_loss", "alpha",
+               "elbo_loss", "reward_mse", "vae_kl", "vae_window_max"]
+    columns += [f"eval_return_ep{e + 1}" for e in range(args.eval_episodes)]
+    columns += [f"eval_success_ep{e + 1}" for e in range(args.eval_episodes)]
+    progress_file = open(run_dir / "progress.csv", "w", newline="")
+    progress = csv.DictWriter(progress_file, fieldnames=columns)
+    progress.writeheader()
+
+    start, env_steps, updates, vae_updates, last_eval = time.time(), 0, 0, 0, "-"
+    for iteration in range(args.iterations):
+        # Data collection (BOReL): at iteration 0 a random-action rollout for every train task, so every
+        # task has VAE data; then each iteration a few tasks get a rollout of the current policy.
+        if iteration == 0:
+            for first in range(0, len(train_tasks), len(envs)):
+                tasks = list(range(first, min(first + len(envs), len(train_tasks))))
+                env_steps += collect(agent, envs, tasks, buffer, args, random_actions=True)
+        tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
+        env_steps += collect(agent, envs, tasks, buffer, args)
+
+        losses = [sac_update(agent, optimizers, buffer, args, rng, target_entropy)
+                  for _ in range(args.rl_updates_per_iter)]
+        losses += [vae_update(agent, optimizers["vae"], buffer, args, rng) for _ in range(args.vae_updates_per_iter)]
+        updates += args.rl_updates_per_iter
+        vae_updates += args.vae_updates_per_iter
+        row = {key: float(np.mean([loss[key] for loss in losses if key in loss])) for key in
+               ("q_loss", "actor_loss", "alpha", "elbo_loss", "reward_mse", "vae_kl")}
+        row.update(iteration=iteration, env_steps=env_steps, updates=updates, vae_updates=vae_updates,
+                   wall_time_s=round(time.time() - start, 2),
+                   vae_window_max=max(buffer.num_inference_transitions(t) for t in range(len(train_tasks))))
+        if (iteration + 1) % args.eval_every == 0 or iteration == args.iterations - 1:
+            result = adaptation_test(agent, eval_envs, 20, args.eval_episodes, args.device, args.env)
+            for e in range(args.eval_episodes):
+                row[f"eval_return_ep{e + 1}"] = float(result["returns"][..., e].mean())
+                row[f"eval_success_ep{e + 1}"] = float(result["success"][..., e].mean())
+            last_eval = " ".join(f"{r:.1f}" for r in result["returns"].mean((0, 1)))
+        progress.writerow(row)
+        progress_file.flush()
+        bad = [key for key in ("q_loss", "actor_loss", "elbo_loss") if not math.isfinite(row[key])]
+        if bad:
+            progress_file.close()
+            sys.exit(f"error: non-finite {bad[0]} at iteration {iteration}; stopping (run folder {run_dir} kept)")
+        elapsed = time.time() - start
+        eta = elapsed / (iteration + 1) * (args.iterations - iteration - 1)
+        print(f"iter {iteration + 1}/{args.iterations} | env steps {env_steps} | {env_steps / elapsed:.0f} steps/s | "
+              f"eval return/ep {last_eval} | ETA {eta / 60:.1f} min", flush=True)
+    progress_file.close()
+
+    torch.save({"algo": "varibad", "config": vars(args), "model": agent.state_dict()}, run_dir / "model.pt")
+    final_test(agent, args, run_dir)
+    print(f"run folder: {run_dir}")
+    return run_dir
+
+
+if __name__ == "__main__":
+    main()
