@@ -31,9 +31,9 @@ from envs import ENV_NAMES, make_env
 # (effective alpha = alpha / reward_scale), and it sets the critic loss against the KL term.
 ENV_DEFAULTS = {
     "point": dict(iterations=150, reward_scale=10.0, alpha=1.0, updates_per_iter=300, tasks_per_iter=5),
-    "point-dense": dict(iterations=100, reward_scale=10.0, alpha=1.0, updates_per_iter=300, tasks_per_iter=5),
-    "cheetah": dict(iterations=60, reward_scale=5.0, alpha=1.0, updates_per_iter=500, tasks_per_iter=5),
-    "ant": dict(iterations=60, reward_scale=5.0, alpha=1.0, updates_per_iter=500, tasks_per_iter=5),
+    "point-dense": dict(iterations=150, reward_scale=10.0, alpha=1.0, updates_per_iter=300, tasks_per_iter=5),
+    "cheetah": dict(iterations=200, reward_scale=5.0, alpha=1.0, updates_per_iter=500, tasks_per_iter=5),
+    "ant": dict(iterations=200, reward_scale=5.0, alpha=1.0, updates_per_iter=500, tasks_per_iter=5),
 }
 
 
@@ -78,9 +78,11 @@ def parse_args(argv=None):
     # Data collection and updates, per iteration
     p.add_argument("--initial-episodes", type=positive_int, default=2, help="prior episodes per train task, iter 0")
     p.add_argument("--tasks-per-iter", type=positive_int)
-    p.add_argument("--prior-episodes", type=int, default=1, help="episodes with z ~ prior per task")
-    p.add_argument("--posterior-episodes", type=int, default=1, help="episodes with z ~ posterior per task")
-    p.add_argument("--rl-episodes", type=int, default=1, help="posterior episodes kept out of the context")
+    # Oyster's split (e.g. 400 prior / 0 posterior / 600 RL-only steps): the context holds z ~ prior
+    # episodes, the same kind of data the first posterior at meta-test is inferred from.
+    p.add_argument("--prior-episodes", type=int, default=2, help="episodes with z ~ prior per task")
+    p.add_argument("--posterior-episodes", type=int, default=0, help="episodes with z ~ posterior per task")
+    p.add_argument("--rl-episodes", type=int, default=2, help="posterior episodes kept out of the context")
     p.add_argument("--updates-per-iter", type=positive_int)
     p.add_argument("--meta-batch", type=positive_int, default=8, help="tasks per gradient step")
     p.add_argument("--batch-size", type=positive_int, default=128, help="RL transitions per task")

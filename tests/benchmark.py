@@ -210,13 +210,149 @@ def bench_buffer(args):
 
 
 # ---------------------------------------------------------------------------------------------
+# Algorithms: gradient updates/s at the default settings against a bare SAC update
+# ---------------------------------------------------------------------------------------------
+
+
+def bare_sac_step(in_dim, act_dim, hidden, batch, threads):
+    """A plain SAC update (twin Q, tanh-Gaussian actor) of the given widths and batch, on random data."""
+    import torch
+    import torch.nn as nn
+
+    torch.set_num_threads(threads)
+
+    def net(out):
+        return nn.Sequential(nn.Linear(in_dim + (act_dim if out == 1 else 0), hidden), nn.ReLU(),
+                             nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out))
+
+    q1, q2, q1_target, q2_target, actor = net(1), net(1), net(1), net(1), net(2 * act_dim)
+    critic_opt = torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=3e-4)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=3e-4)
+    s, a, r, s2 = torch.randn(batch, in_dim), torch.rand(batch, act_dim) * 2 - 1, torch.randn(batch), torch.randn(batch, in_dim)
+
+    def policy(x):
+        mean, log_std = actor(x).chunk(2, -1)
+        std = log_std.clamp(-20, 2).exp()
+        u = mean + std * torch.randn_like(mean)
+        action = torch.tanh(u)
+        log_prob = (-0.5 * ((u - mean) / std) ** 2 - std.log()).sum(-1) - torch.log(1 - action**2 + 1e-6).sum(-1)
+        return action, log_prob
+
+    def step():
+        with torch.no_grad():
+            a2, logp2 = policy(s2)
+            x2 = torch.cat([s2, a2], -1)
+            target = r + 0.99 * (torch.min(q1_target(x2), q2_target(x2)).squeeze(-1) - 0.1 * logp2)
+        x = torch.cat([s, a], -1)
+        q_loss = ((q1(x).squeeze(-1) - target) ** 2).mean() + ((q2(x).squeeze(-1) - target) ** 2).mean()
+        critic_opt.zero_grad(), q_loss.backward(), critic_opt.step()
+        a_pi, logp = policy(s)
+        x_pi = torch.cat([s, a_pi], -1)
+        actor_loss = (0.1 * logp - torch.min(q1(x_pi), q2(x_pi)).squeeze(-1)).mean()
+        actor_opt.zero_grad(), actor_loss.backward(), actor_opt.step()
+        with torch.no_grad():
+            for net_, target_net in ((q1, q1_target), (q2, q2_target)):
+                for p, p_target in zip(net_.parameters(), target_net.parameters()):
+                    p_target.lerp_(p, 0.005)
+
+    return step
+
+
+def rate(step, seconds):
+    """Calls per second of `step`, after two warm-up calls."""
+    step(), step()
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        step()
+        count += 1
+    return count / (time.perf_counter() - start)
+
+
+def algorithm_setup(module, env_name, threads):
+    """An agent, its optimizers and a buffer filled by one initial collection, at the file's defaults."""
+    import torch
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    _, args = module.parse_args(["--env", env_name, "--threads", str(threads)])
+    env_pool = [envs.make_env(env_name, seed=i) for i in range(args.tasks_per_iter)]
+    obs_dim, act_dim = env_pool[0].observation_space.shape[0], env_pool[0].action_space.shape[0]
+    agent = module.Agent(obs_dim, act_dim, args)
+    buffer = MultiTaskBuffer(len(env_pool[0].train_tasks), memory="long")
+    return args, agent, env_pool, buffer, obs_dim, act_dim
+
+
+def bench_pearl(args):
+    """PEARL's update (encoder + SAC on a meta-batch) against a bare SAC update of the same widths and total batch."""
+    import torch
+
+    import pearl
+
+    rows = []
+    for env_name in ("point", "cheetah"):
+        for threads in (1, 2):
+            cfg, agent, env_pool, buffer, obs_dim, act_dim = algorithm_setup(pearl, env_name, threads)
+            rng = np.random.default_rng(0)
+            tasks = list(range(len(env_pool[0].train_tasks)))
+            for first in range(0, len(tasks), len(env_pool)):
+                pearl.collect(agent, env_pool, tasks[first:first + len(env_pool)], buffer, [("prior", True)], cfg, rng)
+            optimizers = {
+                "critic": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters())),
+                "actor": torch.optim.Adam(agent.actor.parameters()), "alpha": torch.optim.Adam([agent.log_alpha])}
+            pearl_rate = rate(lambda: pearl.update(agent, optimizers, buffer, cfg, rng, -float(act_dim)), args.seconds)
+            batch = cfg.meta_batch * cfg.batch_size
+            sac_rate = rate(bare_sac_step(obs_dim + cfg.latent_dim, act_dim, cfg.hidden, batch, threads), args.seconds)
+            ratio = pearl_rate / sac_rate
+            rows.append([env_name, str(threads), f"{cfg.meta_batch} x {cfg.batch_size} = {batch}", str(cfg.hidden),
+                         f"{pearl_rate:.1f}", f"{sac_rate:.1f}", f"{ratio:.2f}x",
+                         f">= 0.7x ({'ok' if ratio >= 0.7 else 'MISSED'})"])
+    print_table("PEARL gradient updates/s (defaults) vs a bare SAC update of the same widths and total batch",
+                ["env", "threads", "batch", "width", "PEARL upd/s", "bare SAC upd/s", "ratio", "target"], rows)
+    return rows
+
+
+def bench_varibad(args):
+    """VariBAD's SAC update (on s + stored belief) and VAE update against the same bare SAC update."""
+    import torch
+
+    import varibad
+
+    rows = []
+    for env_name in ("point", "cheetah"):
+        for threads in (1, 2):
+            cfg, agent, env_pool, buffer, obs_dim, act_dim = algorithm_setup(varibad, env_name, threads)
+            rng = np.random.default_rng(0)
+            tasks = list(range(len(env_pool[0].train_tasks)))
+            for first in range(0, len(tasks), len(env_pool)):
+                varibad.collect(agent, env_pool, tasks[first:first + len(env_pool)], buffer, cfg, random_actions=True)
+            optimizers = {"critic": torch.optim.Adam(agent.critic.parameters()),
+                          "actor": torch.optim.Adam(agent.actor.parameters()),
+                          "alpha": torch.optim.Adam([agent.log_alpha]),
+                          "vae": torch.optim.Adam(list(agent.encoder.parameters()) + list(agent.decoder.parameters()))}
+            rl_rate = rate(lambda: varibad.sac_update(agent, optimizers, buffer, cfg, rng, -float(act_dim)), args.seconds)
+            vae_rate = rate(lambda: varibad.vae_update(agent, optimizers["vae"], buffer, cfg, rng), args.seconds)
+            batch = cfg.meta_batch * cfg.batch_size
+            sac_rate = rate(bare_sac_step(obs_dim + 2 * cfg.latent_dim, act_dim, cfg.hidden, batch, threads),
+                            args.seconds)
+            ratio = rl_rate / sac_rate
+            rows.append([env_name, str(threads), str(batch), f"{rl_rate:.1f}", f"{sac_rate:.1f}", f"{ratio:.2f}x",
+                         f">= 0.8x ({'ok' if ratio >= 0.8 else 'MISSED'})",
+                         f"{vae_rate:.1f} ({cfg.vae_batch} rollouts x {cfg.episodes_per_task * env_pool[0].max_episode_steps}"
+                         f" steps, {cfg.elbo_terms} ELBO terms)"])
+    print_table("VariBAD updates/s (defaults) vs a bare SAC update of the same widths and total batch",
+                ["env", "threads", "RL batch", "RL upd/s", "bare SAC upd/s", "ratio", "target", "VAE upd/s"], rows)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
 # Driver
 # ---------------------------------------------------------------------------------------------
 
 SECTIONS = {
     "envs": bench_envs,
     "buffer": bench_buffer,
-    # "pearl": bench_pearl, "varibad": bench_varibad  <- added by their authors
+    "pearl": bench_pearl,
+    "varibad": bench_varibad,
 }
 
 

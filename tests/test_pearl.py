@@ -138,3 +138,29 @@ def test_memory_mode_sets_the_inference_window(tmp_path, memory):
         assert max(window) <= one_round
     else:
         assert window == sorted(window) and window[-1] > one_round + 60
+
+
+def test_gru_encoder_is_order_sensitive_and_runs(tmp_path):
+    """The GRU encoder reads the context in order; a tiny run with it completes."""
+    run_dir = pearl.main(TINY + ["--env", "point", "--encoder", "gru", "--out", str(tmp_path)])
+    assert np.isfinite(np.load(run_dir / "adaptation.npz")["latents"]).all()
+    encoder = pearl.ContextEncoder(ctx_dim=7, hidden=8, latent_dim=5, kind="gru")
+    context = torch.randn(3, 10, 7)
+    mu, var = encoder(context)
+    mu_reversed, _ = encoder(context.flip(1))
+    assert mu.shape == (3, 5) and (var > 0).all() and not torch.allclose(mu, mu_reversed)
+
+
+def test_nan_loss_stops_the_run_and_keeps_the_folder(tmp_path, monkeypatch, capsys):
+    real_update = pearl.update
+
+    def update_with_nan(*args, **kwargs):
+        losses = real_update(*args, **kwargs)
+        return dict(losses, q_loss=float("nan"))
+
+    monkeypatch.setattr(pearl, "update", update_with_nan)
+    with pytest.raises(SystemExit) as exit_info:
+        pearl.main(TINY + ["--env", "point", "--out", str(tmp_path)])
+    assert "non-finite q_loss at iteration 0" in str(exit_info.value.code)
+    run_dir = next(tmp_path.iterdir())
+    assert len(read_progress(run_dir)) == 1 and (run_dir / "config.json").is_file()

@@ -194,3 +194,17 @@ def test_memory_mode_sets_the_vae_window(tmp_path, memory):
         assert max(window) == one_rollout
     else:
         assert window == sorted(window) and window[-1] > 2 * one_rollout
+
+
+def test_nan_loss_stops_the_run_and_keeps_the_folder(tmp_path, monkeypatch):
+    real_update = varibad.vae_update
+
+    def update_with_nan(*args, **kwargs):
+        return dict(real_update(*args, **kwargs), elbo_loss=float("nan"))
+
+    monkeypatch.setattr(varibad, "vae_update", update_with_nan)
+    with pytest.raises(SystemExit) as exit_info:
+        varibad.main(TINY + ["--env", "point", "--out", str(tmp_path)])
+    assert "non-finite elbo_loss at iteration 0" in str(exit_info.value.code)
+    run_dir = next(tmp_path.iterdir())
+    assert len(read_progress(run_dir)) == 1 and (run_dir / "config.json").is_file()
