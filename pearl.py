@@ -358,8 +358,8 @@ def final_test(agent, args, run_dir, name="adaptation.npz"):
     result = adaptation_test(agent, envs, len(envs[0].test_tasks), args.eval_episodes, args.device, args.env)
     result["tasks"] = envs[0].test_tasks
     np.savez(run_dir / name, **result)
-    print("final adaptation, return per episode:", np.round(result["returns"].mean((0, 1)), 2).tolist())
-    print("final adaptation, success per episode:", np.round(result["success"].mean((0, 1)), 3).tolist())
+    print("final adaptation, return per episode:", " ".join(f"{r:.2f}" for r in result["returns"].mean((0, 1))))
+    print("final adaptation, success per episode:", " ".join(f"{s:.3f}" for s in result["success"].mean((0, 1))))
     return result
 
 

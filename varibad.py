@@ -72,7 +72,9 @@ def parse_args(argv=None):
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
     p.add_argument("--alpha", type=positive_float, help="entropy temperature (per-env default)")
     p.add_argument("--autotune", action="store_true", help="learn alpha towards entropy -act_dim")
-    p.add_argument("--kl-weight", type=float, default=0.1, help="weight of KL(q_t || q_t-1) in the ELBO")
+    # The reconstruction term is a mean over decoded steps (VariBAD's code sums them), so the KL weight is
+    # about 1 / T of VariBAD's kl_weight = 1; at 0.1 the belief collapsed to the prior on `point`.
+    p.add_argument("--kl-weight", type=float, default=0.01, help="weight of KL(q_t || q_t-1) in the ELBO")
     p.add_argument("--elbo-terms", type=int, default=20, help="belief steps t decoded per rollout (0: all)")
     # Data collection and updates, per iteration
     p.add_argument("--episodes-per-task", type=positive_int, default=2, help="episodes of one BAMDP rollout")
