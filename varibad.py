@@ -2,12 +2,11 @@
 
     python varibad.py --memory long --env cheetah
 
-A GRU encoder turns the history (a, r, s') into a belief q(z | tau_:t) that is carried across the
-episodes of a BAMDP rollout; a reward decoder trains it through the ELBO; SAC acts on s + belief. The
-memory strategy (SPEC section 3) acts only inside `MultiTaskBuffer`: with `--memory short` the VAE
-trains on a task's latest rollouts, with `--memory long` on its whole history. The RL batch is the same
-in both modes. The file reads top to bottom like pearl.py: arguments, networks, losses, data
-collection, evaluation, training loop.
+A GRU encoder turns the history (a, r, s') into a belief q(z | tau_:t), carried across the episodes of
+a BAMDP rollout; a reward decoder trains it through the ELBO; SAC acts on s + belief. The memory
+strategy acts only inside `MultiTaskBuffer`: with `--memory short` the VAE trains on a task's latest
+rollouts, with `--memory long` on its whole history; the RL batch is the same in both modes. Reads top
+to bottom like pearl.py: arguments, networks, losses, data collection, evaluation, training loop.
 """
 
 import argparse
