@@ -166,6 +166,23 @@ class MultiTaskBuffer:
                              "(no for_inference data since the last start_collection?)")
         return trajs
 
+    def relabel(self, task, function):
+        """Rewrite stored data in place: `function` gets every fully stored trajectory of the task (any
+        window, equal lengths) as arrays [n, T, ...] and returns a dict of new arrays for some keys.
+        VariBAD uses it to recompute its stored beliefs with the current encoder."""
+        storage = self.storage(task)
+        n = storage.num_traj
+        trajs = np.flatnonzero(storage.traj_start[:n] >= storage.num_added - storage.capacity)
+        if len(trajs) == 0:
+            return
+        lengths = storage.traj_length[trajs]
+        if np.any(lengths != lengths[0]):
+            raise ValueError(f"task {task}: stored trajectories have different lengths {np.unique(lengths)}")
+        index = storage.traj_start[trajs][:, None] + np.arange(lengths[0])
+        slots = index % len(next(iter(storage.arrays.values())))
+        for key, value in function(storage.gather(index)).items():
+            storage.arrays[key][slots] = value
+
     def num_transitions(self, task):
         return self.storage(task).size
 

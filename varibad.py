@@ -75,6 +75,8 @@ def parse_args(argv=None):
     # about 1 / T of VariBAD's kl_weight = 1; at 0.1 the belief collapsed to the prior on `point`.
     p.add_argument("--kl-weight", type=float, default=0.01, help="weight of KL(q_t || q_t-1) in the ELBO")
     p.add_argument("--elbo-terms", type=int, default=20, help="belief steps t decoded per rollout (0: all)")
+    p.add_argument("--stale-beliefs", action="store_true",
+                   help="SAC uses the beliefs computed at collection time (BOReL) instead of refreshed ones")
     # Data collection and updates, per iteration
     p.add_argument("--episodes-per-task", type=positive_int, default=2, help="episodes of one BAMDP rollout")
     p.add_argument("--tasks-per-iter", type=positive_int)
@@ -286,6 +288,19 @@ def vae_update(agent, optimizer, buffer, args, rng):
     return {"elbo_loss": loss.item(), "reward_mse": reconstruction.item(), "vae_kl": kl.item()}
 
 
+@torch.no_grad()
+def refresh_beliefs(agent, buffer, device):
+    """Recompute every stored belief with the current encoder. A belief stored at collection time was
+    made by an older encoder, whose latent code means something else by now, so SAC learns to ignore it;
+    re-encoding the (short, 2-episode) rollouts after each VAE phase keeps SAC's input consistent."""
+    def encode(rollouts):
+        x = as_tensors({k: rollouts[k] for k in ("action", "reward", "next_obs")}, device)
+        beliefs = agent.encoder(x["action"], x["reward"], x["next_obs"]).cpu().numpy()  # [n, T + 1, 2L]
+        return {"belief": beliefs[:, :-1], "next_belief": beliefs[:, 1:]}
+    for task in range(len(buffer.tasks)):
+        buffer.relabel(task, encode)
+
+
 # ----------------------------------------------------------------------------- data collection
 @torch.no_grad()
 def rollout(agent, envs, num_episodes, device, deterministic=False, random_actions=False):
@@ -465,6 +480,8 @@ def main(argv=None):
         losses = [sac_update(agent, optimizers, buffer, args, rng, target_entropy)
                   for _ in range(args.rl_updates_per_iter)]
         losses += [vae_update(agent, optimizers["vae"], buffer, args, rng) for _ in range(args.vae_updates_per_iter)]
+        if not args.stale_beliefs:
+            refresh_beliefs(agent, buffer, args.device)
         updates += args.rl_updates_per_iter
         vae_updates += args.vae_updates_per_iter
         row = {key: float(np.mean([loss[key] for loss in losses if key in loss])) for key in

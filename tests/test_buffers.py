@@ -398,3 +398,29 @@ def test_unequal_trajectory_lengths_in_window():
     with pytest.raises(ValueError, match="different lengths"):
         buf.sample_trajectories(0, 2, rng())
     assert buf.sample_context(0, 10, rng())["obs"].shape == (10, 3)  # transitions are fine
+
+
+def test_relabel_rewrites_every_fully_stored_trajectory():
+    """relabel sees all fully stored trajectories (both windows), in order, and writes the new values back."""
+    buf = MultiTaskBuffer(2, memory="short", capacity=100)
+    feeder = Feeder(buf)
+    for round_id in range(5):  # serials [0,30) .. [120,150); [30,60) is partly evicted at capacity 100
+        buf.start_collection(0)
+        feeder.add(0, T=30, round_id=round_id)
+    feeder.add(1, T=30)
+    seen = []
+
+    def negate_reward(trajs):
+        seen.append(trajs["serial"][:, 0].tolist())
+        return {"reward": -trajs["reward"]}
+
+    buf.relabel(0, negate_reward)
+    assert seen == [[60, 90, 120]]  # the short window holds only [120,150): relabel ignores windows
+    rl = buf.sample_transitions(0, 5000, rng())
+    whole = rl["serial"] >= 60
+    np.testing.assert_array_equal(rl["reward"][whole], rl["serial"][whole])  # rewritten: -(-serial)
+    np.testing.assert_array_equal(rl["reward"][~whole], -rl["serial"][~whole])  # partly evicted: untouched
+    assert np.all(buf.sample_transitions(1, 100, rng())["reward"] <= 0)  # other tasks untouched
+    buf.relabel(0, lambda trajs: {})  # no-op function is fine; an empty task is skipped
+    MultiTaskBuffer(1).relabel(0, negate_reward)
+    assert len(seen) == 1

@@ -86,6 +86,31 @@ def test_stepwise_beliefs_match_the_sequence_encoder():
     np.testing.assert_allclose(beliefs[0, :-1].numpy(), data["belief"][0], atol=1e-5)
 
 
+def test_refresh_beliefs_recomputes_stored_beliefs_with_the_current_encoder():
+    """After the encoder changes, refresh_beliefs makes every stored belief the new encoder's belief."""
+    agent = small_agent()
+    buffer = MultiTaskBuffer(2, memory="short")
+    envs = [make_env("point", seed=0), make_env("point", seed=1)]
+    _, args = varibad.parse_args(["--env", "point"])
+    for _ in range(2):
+        varibad.collect(agent, envs, [0, 1], buffer, args)
+    with torch.no_grad():
+        for p in agent.encoder.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    stale = buffer.sample_transitions(0, 200, np.random.default_rng(0))
+    varibad.refresh_beliefs(agent, buffer, "cpu")
+    for task in range(2):
+        storage = buffer.tasks[task]
+        data = varibad.as_tensors({k: v[:storage.size].reshape(2, 120, -1) for k, v in storage.arrays.items()}, "cpu")
+        with torch.no_grad():
+            beliefs = agent.encoder(data["action"], data["reward"][..., 0], data["next_obs"]).numpy()
+        np.testing.assert_allclose(storage.arrays["belief"][:240].reshape(2, 120, -1), beliefs[:, :-1], atol=1e-5)
+        np.testing.assert_allclose(storage.arrays["next_belief"][:240].reshape(2, 120, -1), beliefs[:, 1:], atol=1e-5)
+    fresh = buffer.sample_transitions(0, 200, np.random.default_rng(0))
+    assert np.abs(fresh["belief"] - stale["belief"]).max() > 1e-3  # the stored beliefs did change
+    np.testing.assert_array_equal(fresh["reward"], stale["reward"])  # and nothing else did
+
+
 def test_elbo_is_finite_and_decreases_on_a_fixed_batch():
     """Toy task: random-action rollouts of the dense point robot for 4 goals; 300 ELBO steps."""
     agent = small_agent()
