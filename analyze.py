@@ -24,6 +24,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt
+import matplotlib.ticker
 import numpy as np
 from sklearn.manifold import TSNE
 from threadpoolctl import threadpool_limits  # a scikit-learn dependency
@@ -160,6 +161,7 @@ def plot_training_curves(groups, path):
         top.set_ylabel("eval return (mean over episodes)")
         bottom.set_ylabel(f"eval {metric_label(env)}")
         bottom.set_xlabel("env steps")
+        bottom.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         if env != "cheetah":
             bottom.set_ylim(-0.05, 1.05)
         if top.lines:

@@ -29,7 +29,7 @@ from envs import ENV_NAMES, make_env
 
 # Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
 ENV_DEFAULTS = {
-    "point": dict(iterations=150, alpha=0.05, rl_updates_per_iter=250, vae_updates_per_iter=25, tasks_per_iter=5),
+    "point": dict(iterations=200, alpha=0.05, rl_updates_per_iter=250, vae_updates_per_iter=25, tasks_per_iter=5),
     "point-dense": dict(iterations=100, alpha=0.1, rl_updates_per_iter=250, vae_updates_per_iter=25, tasks_per_iter=5),
     "cheetah": dict(iterations=60, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25, tasks_per_iter=3),
     "ant": dict(iterations=60, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25, tasks_per_iter=3),
