@@ -307,13 +307,12 @@ def rollout(agent, envs, num_episodes, device, deterministic=False, random_actio
     """A BAMDP rollout of `num_episodes` episodes in every env in lockstep; arrays [n_envs, E * H, ...].
 
     The belief starts at the prior and is carried across the episodes; it is reset only here, when a
-    new rollout begins. Each transition stores the belief before and after it (BOReL's stale beliefs)."""
+    new rollout begins. Each transition stores the belief before and after it (refresh_beliefs later
+    recomputes them with the newer encoder, unless --stale-beliefs)."""
     n = len(envs)
     hidden = torch.zeros(n, agent.encoder.hidden_size, device=device)
     belief = agent.encoder.belief(hidden)
-    keys = ("obs", "action", "reward", "next_obs", "done", "belief", "next_belief", "success", "position",
-            "speed_error")
-    steps = {key: [] for key in keys}
+    steps = {}
     for _ in range(num_episodes):
         obs = np.stack([env.reset()[0] for env in envs])
         for _ in range(envs[0].max_episode_steps):
@@ -329,16 +328,13 @@ def rollout(agent, envs, num_episodes, device, deterministic=False, random_actio
                                         torch.as_tensor(reward, device=device), torch.as_tensor(next_obs, device=device))
             next_belief = agent.encoder.belief(hidden)
             infos = [r[4] for r in results]
-            steps["obs"].append(obs)
-            steps["action"].append(action)
-            steps["reward"].append(reward)
-            steps["next_obs"].append(next_obs)
-            steps["done"].append([r[2] for r in results])  # terminated: always False in our tasks
-            steps["belief"].append(belief.cpu().numpy())
-            steps["next_belief"].append(next_belief.cpu().numpy())
-            steps["success"].append([i["success"] for i in infos])
-            steps["position"].append([i["position"] for i in infos])
-            steps["speed_error"].append([abs(i.get("x_velocity", 0.0) - env.task[0]) for i, env in zip(infos, envs)])
+            record = {"obs": obs, "action": action, "reward": reward, "next_obs": next_obs,
+                      "done": [r[2] for r in results],  # terminated: always False in our tasks
+                      "belief": belief.cpu().numpy(), "next_belief": next_belief.cpu().numpy(),
+                      "success": [i["success"] for i in infos], "position": [i["position"] for i in infos],
+                      "speed_error": [abs(i.get("x_velocity", 0.0) - env.task[0]) for i, env in zip(infos, envs)]}
+            for key, value in record.items():
+                steps.setdefault(key, []).append(value)
             obs, belief = next_obs, next_belief
     return {key: np.asarray(value, np.float32).swapaxes(0, 1) for key, value in steps.items()}
 
