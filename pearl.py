@@ -31,7 +31,7 @@ from envs import ENV_NAMES, make_env
 # (effective alpha = alpha / reward_scale), and it sets the critic loss against the KL term.
 ENV_DEFAULTS = {
     "point": dict(iterations=150, reward_scale=10.0, alpha=1.0, updates_per_iter=300, tasks_per_iter=5),
-    "point-dense": dict(iterations=150, reward_scale=10.0, alpha=1.0, updates_per_iter=300, tasks_per_iter=5),
+    "point-dense": dict(iterations=300, reward_scale=10.0, alpha=1.0, updates_per_iter=300, tasks_per_iter=5),
     "cheetah": dict(iterations=200, reward_scale=5.0, alpha=1.0, updates_per_iter=500, tasks_per_iter=5),
     "ant": dict(iterations=200, reward_scale=5.0, alpha=1.0, updates_per_iter=500, tasks_per_iter=5),
 }
