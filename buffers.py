@@ -94,12 +94,22 @@ class TaskStorage:
         self.num_traj += 1
         self.num_added += length
 
+    def fully_stored(self):
+        """Mask over trajectories: True where FIFO eviction has not touched any of its transitions."""
+        return self.traj_start[:self.num_traj] >= self.num_added - self.capacity
+
     def window(self, memory):
         """Indices of the trajectories in the inference window that are still fully stored (FIFO)."""
         n = self.num_traj
-        alive = self.traj_start[:n] >= self.num_added - self.capacity
         in_window = inference_window(memory, self.traj_round[:n], self.traj_for_inference[:n], self.round)
-        return np.flatnonzero(alive & in_window)
+        return np.flatnonzero(self.fully_stored() & in_window)
+
+    def common_length(self, trajs, task):
+        """The length T shared by the trajectories `trajs` (whole-trajectory batches need one T)."""
+        lengths = self.traj_length[trajs]
+        if np.any(lengths != lengths[0]):
+            raise ValueError(f"task {task}: trajectories have different lengths {np.unique(lengths)}")
+        return lengths[0]
 
     def gather(self, absolute_indices):
         slots = absolute_indices % len(next(iter(self.arrays.values())))
@@ -153,11 +163,9 @@ class MultiTaskBuffer:
         """Inference batch: n whole trajectories from the window (equal lengths), arrays [n, T, ...]."""
         storage = self.storage(task, n)
         trajs = self.nonempty_window(task)
-        lengths = storage.traj_length[trajs]
-        if np.any(lengths != lengths[0]):
-            raise ValueError(f"task {task}: window trajectories have different lengths {np.unique(lengths)}")
+        length = storage.common_length(trajs, task)
         chosen = trajs[rng.integers(0, len(trajs), size=n)]
-        return storage.gather(storage.traj_start[chosen][:, None] + np.arange(lengths[0]))
+        return storage.gather(storage.traj_start[chosen][:, None] + np.arange(length))
 
     def nonempty_window(self, task):
         trajs = self.storage(task).window(self.memory)
@@ -171,14 +179,10 @@ class MultiTaskBuffer:
         window, equal lengths) as arrays [n, T, ...] and returns a dict of new arrays for some keys.
         VariBAD uses it to recompute its stored beliefs with the current encoder."""
         storage = self.storage(task)
-        n = storage.num_traj
-        trajs = np.flatnonzero(storage.traj_start[:n] >= storage.num_added - storage.capacity)
+        trajs = np.flatnonzero(storage.fully_stored())
         if len(trajs) == 0:
             return
-        lengths = storage.traj_length[trajs]
-        if np.any(lengths != lengths[0]):
-            raise ValueError(f"task {task}: stored trajectories have different lengths {np.unique(lengths)}")
-        index = storage.traj_start[trajs][:, None] + np.arange(lengths[0])
+        index = storage.traj_start[trajs][:, None] + np.arange(storage.common_length(trajs, task))
         slots = index % len(next(iter(storage.arrays.values())))
         for key, value in function(storage.gather(index)).items():
             storage.arrays[key][slots] = value
