@@ -1,22 +1,29 @@
-"""Figures and a summary table from run folders (SPEC section 7).
+"""Figures, a summary table and a study plan from run folders (SPEC section 7).
 
-    python analyze.py RUNS_DIR [--out figures]
+    python analyze.py RUNS_DIR [--out figures] [--seeds 0-4]
+    python analyze.py plan --env point --algo pearl varibad --memory long short --seeds 0-4 [--results results] [-- FLAGS]
 
-Finds every run folder under RUNS_DIR (a directory holding config.json), groups the runs by
-(env, algo, memory) across seeds and writes into --out:
+Finds every run folder under RUNS_DIR (a directory holding config.json) and groups the runs across
+seeds by env, algo, memory and every other config value in which runs of the same env and algo differ
+(except the seed and bookkeeping such as --out or --threads), so that an ablation is never pooled with
+the default as if it were another seed; each group is named by those values. Writes into --out:
   training_curves.png               eval return and success against env steps (mean and std over seeds)
-  adaptation.png                    return and success per episode of the final test (adaptation.npz)
-  tsne_<env>_<algo>.png             t-SNE of the final latents, long and short memory side by side
-  behaviour_<env>_<algo>_<mem>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
+  adaptation.png                    return, success (and the cheetah's speed error) per test episode
+  tsne_<env>_<algo>.png             t-SNE of the final latents, one panel per group
+  behaviour_<env>_<algo>_<group>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
   summary.md                        the final test per episode as mean ± std over seeds
-For the cheetah the "success" arrays hold the mean |v - v*| over an episode's second half (lower is better).
-Half-written run folders are skipped with a message on stderr.
+Success is "the goal region was reached" (point, ant) or "the velocity band was held over the episode's
+second half" (cheetah, whose mean |v - v*| there is the separate `speed_error`). Half-written run
+folders are skipped with a message on stderr. `plan` prints one command per (seed, env, algo, memory)
+cell that has no finished run under --results yet, for xargs, GNU parallel or a Slurm array.
 """
 import argparse
 import csv
 import json
+import re
+import shlex
 import sys
-import zipfile
+import tempfile
 from collections import defaultdict
 from pathlib import Path
 
@@ -37,8 +44,12 @@ except ImportError:  # envs needs gymnasium and mujoco; the figures do not
 CHEETAH_DT = 0.05  # HalfCheetah-v5: frame_skip 5 x timestep 0.01 s
 SPEED_BAND = 0.5  # the cheetah's sparse bonus band |v - v*| <= 0.5 (SPEC section 2)
 ADAPTATION_KEYS = ("returns", "success", "latents", "tasks", "positions")
-MEMORY_COLOURS = {"long": "tab:blue", "short": "tab:orange"}
-ALGO_STYLES = {"pearl": ("-", "o"), "varibad": ("--", "s")}  # line style, marker
+# Config fields that never make two runs different experiments (besides the seed).
+BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "versions", "command_line"}
+PLAN_FIXED_FLAGS = {"env", "memory", "seed", "out", "threads", "device"}  # set by the plan itself
+MEMORY_COLOURS = {"long": "tab:blue", "short": "tab:orange", "short-all": "tab:green"}
+ALGO_LINES = {"pearl": "-", "varibad": "--"}
+SETTING_MARKERS = "osD^vP*X"  # one per setting of the same algo and memory
 DPI = 100
 
 
@@ -47,16 +58,23 @@ def log(message):
 
 
 def metric_label(env):
-    return "mean |v - v*| (2nd half)" if env == "cheetah" else "success rate"
+    return "success (band |v - v*| <= 0.5 held, 2nd half)" if env == "cheetah" else "success (goal reached)"
 
 
 def seeds(n):
     return f"{n} seed" + "s" * (n != 1)
 
 
-def style(algo, memory):
-    line, marker = ALGO_STYLES.get(algo, (":", "^"))
-    return dict(color=MEMORY_COLOURS.get(memory, "tab:gray"), linestyle=line, marker=marker)
+def group_label(key):
+    _, algo, memory, setting = key
+    return f"{algo} / {memory}" + (f" / {setting}" if setting else "")
+
+
+def style(key, groups):
+    env, algo, memory, setting = key
+    settings = sorted({k[3] for k in groups if k[:3] == (env, algo, memory)})
+    return dict(color=MEMORY_COLOURS.get(memory, "tab:gray"), linestyle=ALGO_LINES.get(algo, ":"),
+                marker=SETTING_MARKERS[settings.index(setting) % len(SETTING_MARKERS)])
 
 
 def save(fig, path):
@@ -84,13 +102,13 @@ def read_eval_rows(rows):
 
 
 def load_run(folder):
-    """One run folder as a dict, or a string saying why it is skipped."""
+    """One run folder as a dict, or a short string (one line, never the file's bytes) saying why it is skipped."""
     try:
         config = json.loads((folder / "config.json").read_text())
         env, algo, memory, seed = (config[key] for key in ("env", "algo", "memory", "seed"))
         seed = int(seed)
     except (OSError, ValueError, TypeError) as error:
-        return f"config.json unreadable ({error})"
+        return f"config.json unreadable ({type(error).__name__})"
     except KeyError as error:
         return f"config.json lacks the key {error}"
 
@@ -101,25 +119,55 @@ def load_run(folder):
             missing = [key for key in ADAPTATION_KEYS if key not in data.files]
             if missing:
                 return f"adaptation.npz lacks the array(s) {', '.join(missing)}"
-            adaptation = {key: data[key] for key in ADAPTATION_KEYS}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
-        return f"adaptation.npz unreadable ({error})"
+            adaptation = {key: data[key] for key in data.files}
+    except Exception as error:  # noqa: BLE001  (not a zip, truncated, corrupt member, pickled objects, ...)
+        return f"adaptation.npz unreadable ({type(error).__name__}: not a complete .npz file)"
     shape = adaptation["returns"].shape  # [tasks, runs, episodes]
-    ndims = {key: array.ndim for key, array in adaptation.items()}
+    ndims = {key: adaptation[key].ndim for key in ADAPTATION_KEYS}
     if (ndims != {"returns": 3, "success": 3, "latents": 3, "tasks": 2, "positions": 5} or 0 in shape
             or adaptation["success"].shape != shape or adaptation["latents"].shape[:2] != shape[:2]
-            or adaptation["tasks"].shape[0] != shape[0] or adaptation["positions"].shape[:3] != shape):
+            or adaptation["tasks"].shape[0] != shape[0] or adaptation["positions"].shape[:3] != shape
+            or adaptation.get("speed_error", adaptation["success"]).shape != shape):
         return "adaptation.npz arrays have inconsistent shapes " + str({k: v.shape for k, v in adaptation.items()})
 
     try:
         with open(folder / "progress.csv", newline="") as file:
             rows = list(csv.DictReader(file))
-    except (OSError, csv.Error) as error:
-        return f"progress.csv unreadable ({error})"
+    except (OSError, csv.Error, UnicodeDecodeError) as error:
+        return f"progress.csv unreadable ({type(error).__name__})"
     if not rows:
         return "progress.csv is empty"
-    return dict(folder=folder, env=str(env), algo=str(algo), memory=str(memory), seed=seed,
+    return dict(folder=folder, env=str(env), algo=str(algo), memory=str(memory), seed=seed, config=config,
                 curve=read_eval_rows(rows), adaptation=adaptation)
+
+
+def group_runs(runs):
+    """{(env, algo, memory, setting): runs sorted by seed}. `setting` names the config values in which the
+    runs of one env and algo differ (bookkeeping and the seed aside), e.g. "stale_beliefs=True"."""
+    families = defaultdict(list)
+    for run in runs:
+        families[(run["env"], run["algo"])].append(run)
+    groups = defaultdict(list)
+    for (env, algo), members in families.items():
+        keys = sorted({key for run in members for key in run["config"]} - BOOKKEEPING - {"env", "algo", "memory"})
+        differing = [key for key in keys if len({json.dumps(run["config"].get(key)) for run in members}) > 1]
+        for run in members:
+            setting = " ".join(f"{key}={run['config'].get(key)}" for key in differing)
+            groups[(env, algo, run["memory"], setting)].append(run)
+    return {key: sorted(members, key=lambda run: (run["seed"], str(run["folder"])))
+            for key, members in sorted(groups.items())}
+
+
+def load_runs(runs_dir, wanted_seeds=None):
+    """Every complete run under runs_dir (recursively), and the folders skipped with their reasons."""
+    runs, skipped = [], []
+    for folder in sorted(path.parent for path in runs_dir.rglob("config.json")):
+        run = load_run(folder)
+        if isinstance(run, str):
+            skipped.append((folder, run))
+        elif wanted_seeds is None or run["seed"] in wanted_seeds:
+            runs.append(run)
+    return runs, skipped
 
 
 def episode_means(runs, key):
@@ -142,30 +190,29 @@ def mean_over_seeds(curves):
 
 # ----------------------------------------------------------------------------- figures
 def plot_training_curves(groups, path):
-    envs = sorted({env for env, _, _ in groups})
+    envs = sorted({key[0] for key in groups})
     fig, axes = plt.subplots(2, len(envs), figsize=(4.5 * len(envs), 6.5), squeeze=False, sharex="col",
                              layout="constrained")
     for col, env in enumerate(envs):
         top, bottom = axes[:, col]
-        for (group_env, algo, memory), runs in groups.items():
+        for key, runs in groups.items():
             curves = [run["curve"] for run in runs if len(run["curve"]["steps"])]
-            if group_env != env or not curves:
+            if key[0] != env or not curves:
                 continue
-            for ax, key in ((top, "returns"), (bottom, "success")):
-                grid, mean, std = mean_over_seeds([(c["steps"], c[key].mean(axis=1)) for c in curves])
-                kwargs = style(algo, memory)
+            for ax, metric in ((top, "returns"), (bottom, "success")):
+                grid, mean, std = mean_over_seeds([(c["steps"], c[metric].mean(axis=1)) for c in curves])
+                kwargs = style(key, groups)
                 kwargs["marker"] = kwargs["marker"] if len(grid) == 1 else None  # a lone point needs a marker
-                ax.plot(grid, mean, label=f"{algo} / {memory} ({seeds(len(curves))})", **kwargs)
+                ax.plot(grid, mean, label=f"{group_label(key)} ({seeds(len(curves))})", **kwargs)
                 ax.fill_between(grid, mean - std, mean + std, color=kwargs["color"], alpha=0.2, linewidth=0)
         top.set_title(env)
         top.set_ylabel("eval return (mean over episodes)")
-        bottom.set_ylabel(f"eval {metric_label(env)}")
+        bottom.set_ylabel(f"eval {metric_label(env)}", fontsize=8 if env == "cheetah" else None)
         bottom.set_xlabel("env steps")
         bottom.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
-        if env != "cheetah":
-            bottom.set_ylim(-0.05, 1.05)
+        bottom.set_ylim(-0.05, 1.05)
         if top.lines:
-            top.legend(fontsize=8)
+            top.legend(fontsize=7)
         else:
             top.text(0.5, 0.5, "no evaluation rows yet", transform=top.transAxes, ha="center")
         for ax in (top, bottom):
@@ -175,27 +222,32 @@ def plot_training_curves(groups, path):
 
 
 def plot_adaptation(groups, path):
-    envs = sorted({env for env, _, _ in groups})
-    fig, axes = plt.subplots(2, len(envs), figsize=(4.5 * len(envs), 6.5), squeeze=False, layout="constrained")
+    envs = sorted({key[0] for key in groups})
+    metrics = [("returns", "return"), ("success", None)]
+    if "cheetah" in envs:  # the cheetah's speed error gets a row of its own (blank for the other envs)
+        metrics.append(("speed_error", "cheetah: mean |v - v*| (2nd half)"))
+    fig, axes = plt.subplots(len(metrics), len(envs), figsize=(4.5 * len(envs), 3.2 * len(metrics)),
+                             squeeze=False, layout="constrained")
     for col, env in enumerate(envs):
-        top, bottom = axes[:, col]
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
-        for i, ((_, algo, memory), runs) in enumerate(members):
-            for ax, key in ((top, "returns"), (bottom, "success")):
-                per_seed = episode_means(runs, key)
+        for row, (metric, label) in enumerate(metrics):
+            ax = axes[row, col]
+            if metric == "speed_error" and env != "cheetah":
+                ax.axis("off")
+                continue
+            for i, (key, runs) in enumerate(members):
+                per_seed = episode_means(runs, metric)
                 episodes = np.arange(1, per_seed.shape[1] + 1) + 0.08 * (i - (len(members) - 1) / 2)  # dodge
                 ax.errorbar(episodes, per_seed.mean(axis=0), yerr=per_seed.std(axis=0), capsize=3,
-                            label=f"{algo} / {memory} ({seeds(len(runs))})", **style(algo, memory))
-        top.set_title(env)
-        top.set_ylabel("return")
-        bottom.set_ylabel(metric_label(env))
-        bottom.set_xlabel("episode of the test run")
-        if env != "cheetah":
-            bottom.set_ylim(-0.05, 1.05)
-        top.legend(fontsize=8)
-        for ax in (top, bottom):
+                            label=f"{group_label(key)} ({seeds(len(runs))})", **style(key, groups))
+            ax.set_ylabel(label or metric_label(env), fontsize=8 if env == "cheetah" else None)
+            if metric == "success":
+                ax.set_ylim(-0.05, 1.05)
             ax.set_xticks(range(1, max(episode_means(runs, "returns").shape[1] for _, runs in members) + 1))
             ax.grid(alpha=0.3)
+        axes[0, col].set_title(env)
+        axes[0, col].legend(fontsize=7)
+        axes[len(metrics) - 1 if env == "cheetah" else 1, col].set_xlabel("episode of the test run")
     fig.suptitle("Final adaptation test: mean over tasks and runs, error bars = std over seeds")
     save(fig, path)
 
@@ -208,20 +260,20 @@ def task_parameter(tasks, env):
 
 
 def plot_tsne(groups, out):
-    for env, algo in sorted({(env, algo) for env, algo, _ in groups}):
-        memories = sorted(memory for e, a, memory in groups if (e, a) == (env, algo))
-        fig, axes = plt.subplots(1, len(memories), figsize=(4.6 * len(memories), 4.2), squeeze=False,
+    for env, algo in sorted({key[:2] for key in groups}):
+        members = [key for key in groups if key[:2] == (env, algo)]
+        fig, axes = plt.subplots(1, len(members), figsize=(4.6 * len(members), 4.2), squeeze=False,
                                  layout="constrained")
-        for ax, memory in zip(axes[0], memories):
-            run = groups[(env, algo, memory)][0]  # the lowest seed
+        for ax, key in zip(axes[0], members):
+            run = groups[key][0]  # the lowest seed
             latents, tasks = run["adaptation"]["latents"], run["adaptation"]["tasks"]
             param, label = task_parameter(tasks, env)
             points = latents.reshape(-1, latents.shape[-1])  # [tasks * runs, latent]
             colours = np.repeat(param, latents.shape[1])
             keep = np.isfinite(points).all(axis=1)
             points, colours = points[keep], colours[keep]
-            ax.set_title(f"{memory} memory (seed {run['seed']}, {tasks.shape[0]} tasks x {latents.shape[1]} runs)",
-                         fontsize=9)
+            ax.set_title(f"{key[2]} memory{' / ' + key[3] if key[3] else ''}\n(seed {run['seed']}, "
+                         f"{tasks.shape[0]} tasks x {latents.shape[1]} runs)", fontsize=8)
             ax.set_xticks([]), ax.set_yticks([])
             if len(points) < 5:
                 ax.text(0.5, 0.5, f"too few latents for t-SNE ({len(points)})", transform=ax.transAxes, ha="center")
@@ -253,18 +305,20 @@ def draw_paths(ax, paths, goal, success, colours):
 
 def draw_velocity(ax, paths, target, error, colours):
     """Cheetah: forward velocity from finite differences of x, against time, with the target."""
-    velocity = np.diff(paths[:, :, 0], axis=1) / CHEETAH_DT  # [episodes, H - 1]
+    velocity = np.diff(paths[:, :, 0].astype(np.float64), axis=1) / CHEETAH_DT  # [episodes, H - 1]
     time = np.arange(1, velocity.shape[1] + 1) * CHEETAH_DT
     ax.axhspan(target - SPEED_BAND, target + SPEED_BAND, color="0.9", label=f"v* ± {SPEED_BAND}")
     for e, v in enumerate(velocity):
         ax.plot(time, v, color=colours[e], linewidth=1, label=f"ep {e + 1}")
     ax.axhline(target, color="k", linestyle="--", label="target v*")
     ax.set_xlabel("time in episode (s)"), ax.set_ylabel("forward velocity v (dx/dt)")
-    ax.set_title(f"v* = {target:.2f}\n|v-v*| (2nd half) per ep: " + " ".join(f"{x:.2f}" for x in error), fontsize=9)
+    ax.set_title(f"v* = {target:.2f}\nspeed error |v-v*| (2nd half) per ep: " + " ".join(f"{x:.2f}" for x in error),
+                 fontsize=8)
 
 
 def plot_behaviour(groups, out, num_tasks=3):
-    for (env, algo, memory), runs in groups.items():
+    for key, runs in groups.items():
+        env, algo, memory, setting = key
         run = runs[0]  # the lowest seed
         adaptation = run["adaptation"]
         tasks = adaptation["tasks"]
@@ -274,34 +328,39 @@ def plot_behaviour(groups, out, num_tasks=3):
         colours = plt.cm.plasma(np.linspace(0, 0.85, episodes))
         fig, axes = plt.subplots(1, len(picks), figsize=(4.2 * len(picks), 4), squeeze=False, layout="constrained")
         for ax, task in zip(axes[0], picks):
-            paths, metric = adaptation["positions"][task, 0], adaptation["success"][task, 0]  # run 0
+            paths = adaptation["positions"][task, 0]  # run 0
             if env == "cheetah":
-                draw_velocity(ax, paths, float(tasks[task, 0]), metric, colours)
+                draw_velocity(ax, paths, float(tasks[task, 0]), adaptation["speed_error"][task, 0], colours)
             else:
-                draw_paths(ax, paths, tasks[task, :2], metric, colours)
+                draw_paths(ax, paths, tasks[task, :2], adaptation["success"][task, 0], colours)
             ax.grid(alpha=0.3)
         axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1))
-        fig.suptitle(f"{env} / {algo} / {memory} memory (seed {run['seed']}): test tasks, run 0, episodes 1-{episodes}")
-        save(fig, out / f"behaviour_{env}_{algo}_{memory}.png")
+        fig.suptitle(f"{env} / {group_label(key)} memory (seed {run['seed']}): test tasks, run 0, "
+                     f"episodes 1-{episodes}", fontsize=10)
+        slug = re.sub(r"[^A-Za-z0-9.=-]+", "_", setting)
+        save(fig, out / f"behaviour_{env}_{algo}_{memory}{'_' + slug if slug else ''}.png")
 
 
 # ----------------------------------------------------------------------------- summary table
 def write_summary(groups, path):
     lines = ["# Final adaptation test", "",
              "Per episode of the final test (adaptation.npz): mean over tasks and runs for each seed, "
-             "then mean ± std (ddof=0) over seeds. Cheetah: mean |v - v*| over the episode's second half "
-             "(lower is better) instead of the success rate.", ""]
-    for env in sorted({env for env, _, _ in groups}):
+             "then mean ± std (ddof=0) over seeds. Success: the goal region was reached (point, ant); the "
+             "velocity band |v - v*| <= 0.5 was held over the episode's second half (cheetah, whose mean "
+             "|v - v*| there is the speed error, lower is better). A group's setting names the config "
+             "values in which it differs from the other runs of its env and algo.", ""]
+    for env in sorted({key[0] for key in groups}):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
         episodes = max(episode_means(runs, "returns").shape[1] for _, runs in members)
-        metric = r"\|v-v*\|" if env == "cheetah" else "success"  # a bare | would split the cell
-        header = ["env", "algo", "memory", "seeds"] + [f"{metric} ep {k + 1}" for k in range(episodes)]
-        header += [f"return ep {k + 1}" for k in range(episodes)]
+        metrics = ["success"] + (["speed_error"] if env == "cheetah" else []) + ["returns"]
+        names = {"success": "success", "speed_error": "speed error", "returns": "return"}
+        header = ["env", "algo", "memory", "setting", "seeds"]
+        header += [f"{names[metric]} ep {k + 1}" for metric in metrics for k in range(episodes)]
         lines += [f"## {env}", "", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-        for (_, algo, memory), runs in members:
-            cells = [env, algo, memory, str(len(runs))]
-            for key in ("success", "returns"):
-                per_seed = episode_means(runs, key)
+        for (_, algo, memory, setting), runs in members:
+            cells = [env, algo, memory, setting or "default", ", ".join(str(run["seed"]) for run in runs)]
+            for metric in metrics:
+                per_seed = episode_means(runs, metric)
                 cells += [f"{per_seed[:, k].mean():.2f} ± {per_seed[:, k].std():.2f}" if k < per_seed.shape[1]
                           else "–" for k in range(episodes)]
             lines.append("| " + " | ".join(cells) + " |")
@@ -310,42 +369,122 @@ def write_summary(groups, path):
     log(f"wrote {path}")
 
 
+# ----------------------------------------------------------------------------- plan
+def parse_seeds(text):
+    """ "0-4" or "0,2,5-7" -> [0, 1, 2, 3, 4] / [0, 2, 5, 6, 7]."""
+    seeds_ = []
+    for part in text.split(","):
+        low, _, high = part.partition("-")
+        if not low.isdigit() or (high and not high.isdigit()) or (high and int(high) < int(low)):
+            raise argparse.ArgumentTypeError(f"seeds must look like 0-4 or 0,2,5-7, got {text!r}")
+        seeds_ += list(range(int(low), int(high or low) + 1))
+    return sorted(set(seeds_))
+
+
+def flag_settings(tokens):
+    """Command-line flags -> {key: value as text}: "--kl-weight 0.1 --stale-beliefs" -> {kl_weight: "0.1",
+    stale_beliefs: "True"}; flags the plan sets itself are dropped."""
+    settings, i = {}, 0
+    while i < len(tokens):
+        name, _, value = tokens[i].partition("=")
+        if not name.startswith("--"):
+            raise ValueError(f"expected a --flag, got {tokens[i]!r}")
+        if not value and i + 1 < len(tokens) and not tokens[i + 1].startswith("--"):
+            value, i = tokens[i + 1], i + 1
+        settings[name[2:].replace("-", "_")] = value or "True"
+        i += 1
+    return {key: value for key, value in settings.items() if key not in PLAN_FIXED_FLAGS}
+
+
+def same_settings(a, b):
+    def normal(value):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return a.keys() == b.keys() and all(normal(a[key]) == normal(b[key]) for key in a)
+
+
+def plan(argv):
+    parser = argparse.ArgumentParser(prog="analyze.py plan", description="Print one command per study cell "
+                                     "(seed x env x algo x memory) that has no finished run under --results.")
+    parser.add_argument("--env", nargs="+", required=True, help="envs of the study, e.g. point cheetah")
+    parser.add_argument("--algo", nargs="+", required=True, choices=("pearl", "varibad"), help="algorithms")
+    parser.add_argument("--memory", nargs="+", required=True, help="memory modes (buffers.MEMORY_MODES)")
+    parser.add_argument("--seeds", type=parse_seeds, required=True, help="e.g. 0-4 or 0,2,5-7")
+    parser.add_argument("--results", type=Path, default=Path("results"), help="the results store (default: results)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1: runs in parallel)")
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    args = parser.parse_args(argv[:len(argv) - len(extra) - (1 if "--" in argv else 0)])
+    try:
+        wanted = flag_settings(extra)
+    except ValueError as error:
+        parser.error(f"extra flags after --: {error}")
+    if args.results.exists() and not args.results.is_dir():
+        parser.error(f"--results {args.results} is not a directory")
+    done = set()
+    if args.results.is_dir():
+        for run in load_runs(args.results)[0]:
+            if same_settings(flag_settings(run["config"].get("command_line", [])), wanted):
+                done.add((run["env"], run["algo"], run["memory"], run["seed"]))
+    for seed in args.seeds:  # seed-major: a study cut short still has every cell's first seeds
+        for env in args.env:
+            for algo in args.algo:
+                for memory in args.memory:
+                    if (env, algo, memory, seed) not in done:
+                        command = ["python", f"{algo}.py", "--env", env, "--memory", memory, "--seed", str(seed),
+                                   "--threads", str(args.threads), "--out", str(args.results)]
+                        print(shlex.join(command + extra))
+    return 0
+
+
 # ----------------------------------------------------------------------------- main
+def checked_out_dir(parser, out):
+    """Create --out (or reject it) before any run is read: not a file, not a dangling link, writable."""
+    if out.is_symlink() and not out.exists():
+        parser.error(f"--out {out} is a dangling symlink")
+    if out.exists() and not out.is_dir():
+        parser.error(f"--out {out} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=out).close()
+    except OSError as error:
+        parser.error(f"--out {out} is not writable ({error.strerror or type(error).__name__})")
+    return out
+
+
 def main(argv=None):
-    parser = argparse.ArgumentParser(description="Figures and a summary table from run folders.")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["plan"]:
+        return plan(argv[1:])
+    parser = argparse.ArgumentParser(description="Figures and a summary table from run folders "
+                                     "(or: analyze.py plan --help).")
     parser.add_argument("runs_dir", type=Path, metavar="RUNS_DIR", help="folder searched recursively for runs")
     parser.add_argument("--out", type=Path, default=Path("figures"), help="output folder (default: figures)")
+    parser.add_argument("--seeds", type=parse_seeds, help="only these run seeds, e.g. 0-4 (default: all)")
     args = parser.parse_args(argv)
     if not args.runs_dir.exists():
         parser.error(f"RUNS_DIR {args.runs_dir} does not exist")
     if not args.runs_dir.is_dir():
         parser.error(f"RUNS_DIR {args.runs_dir} is not a directory")
-
-    folders = sorted(path.parent for path in args.runs_dir.rglob("config.json"))
-    if not folders:
+    if not any(args.runs_dir.rglob("config.json")):
         parser.error(f"no run folders (directories with config.json) under {args.runs_dir}")
-    runs = []
-    for folder in folders:
-        run = load_run(folder)
-        if isinstance(run, str):
-            log(f"skipping {folder}: {run}")
-        else:
-            runs.append(run)
+    checked_out_dir(parser, args.out)
+
+    runs, skipped = load_runs(args.runs_dir, args.seeds)
+    for folder, reason in skipped:
+        log(f"skipping {folder}: {reason}")
     if not runs:
-        parser.error(f"none of the {len(folders)} run folder(s) under {args.runs_dir} is complete (see above)")
-
-    groups = defaultdict(list)
-    for run in sorted(runs, key=lambda run: (run["seed"], str(run["folder"]))):
-        groups[(run["env"], run["algo"], run["memory"])].append(run)
-    groups = dict(sorted(groups.items()))
+        parser.error(f"none of the {len(runs) + len(skipped)} run folder(s) under {args.runs_dir} is complete"
+                     f"{' for seeds ' + str(args.seeds) if args.seeds else ''} (see above)")
+    groups = group_runs(runs)
     log(f"found {len(runs)} runs in {len(groups)} groups")
-    for (env, algo, memory), members in groups.items():
-        seeds = [run["seed"] for run in members]
-        log(f"  {env} / {algo} / {memory}: seeds {seeds}")
-        if len(set(seeds)) < len(seeds):
-            log(f"  note: {env} / {algo} / {memory} has a seed more than once; each run counts")
+    for key, members in groups.items():
+        seeds_ = [run["seed"] for run in members]
+        log(f"  {key[0]} / {group_label(key)}: seeds {seeds_}")
+        if len(set(seeds_)) < len(seeds_):
+            log(f"  note: {key[0]} / {group_label(key)} has a seed more than once; each run counts")
 
-    args.out.mkdir(parents=True, exist_ok=True)
     plot_training_curves(groups, args.out / "training_curves.png")
     plot_adaptation(groups, args.out / "adaptation.png")
     plot_tsne(groups, args.out)

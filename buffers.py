@@ -1,4 +1,4 @@
-"""MultiTaskBuffer: one replay buffer per task, with a long or a short memory for inference data.
+"""MultiTaskBuffer: one replay buffer per task, with a long or a short memory (SPEC section 3).
 
     buf = MultiTaskBuffer(num_tasks=80, memory="short")
     buf.start_collection(task)                    # right before new data for `task` is collected
@@ -6,25 +6,36 @@
     rl_batch = buf.sample_transitions(task, 256, rng)   # SAC: every stored transition of the task
     context = buf.sample_context(task, 100, rng)        # task inference: the memory window only
 
-The RL sampler is the same in both modes; the memory strategy acts only through `inference_window`.
+The memory strategy acts only through the two window functions below: `inference_window` (what the
+inference network samples) and `rl_window` (what the RL batch samples; everything except in short-all).
 """
 
 import numpy as np
 
-MEMORY_MODES = ("long", "short")
+MEMORY_MODES = ("long", "short", "short-all")  # pearl.py and varibad.py take their --memory choices here
 
 
 def inference_window(memory, rounds, for_inference, current_round):
     """Which stored trajectories of a task the inference network may sample (a boolean mask).
 
     Long memory: every trajectory ever stored for inference, so the encoder sees the task's whole
-    history, collected by many past policies. Short memory: only trajectories from the latest
-    collection round (PEARL clears a task's context buffer right before collecting for it), so the
-    encoder sees data of the current policy only. `rounds` holds each trajectory's collection round.
+    history, collected by many past policies. Short memory (and short-all): only trajectories from the
+    latest collection round (PEARL clears a task's context buffer right before collecting for it), so
+    the encoder sees data of the current policy only. `rounds` holds each trajectory's collection round.
     """
     if memory == "long":
         return for_inference
     return for_inference & (rounds == current_round)
+
+
+def rl_window(memory, rounds, current_round):
+    """Which stored trajectories of a task the RL batch may sample (a boolean mask), or None for every
+    stored transition. Long and short: None (PEARL's code never clears the RL buffer). Short-all, the
+    paper's wording (section 3.3, "clearing the replay buffer at the start of each training iteration"):
+    only the task's latest collection round."""
+    if memory == "short-all":
+        return rounds == current_round
+    return None
 
 
 class TaskStorage:
@@ -50,6 +61,9 @@ class TaskStorage:
         if not isinstance(traj, dict) or not traj:
             raise ValueError("a trajectory must be a non-empty dict of arrays")
         traj = {key: np.asarray(value) for key, value in traj.items()}
+        for key, value in traj.items():
+            if value.dtype.kind == "f" and not np.isfinite(value).all():
+                raise ValueError(f"trajectory array {key!r} holds NaN or infinite values; expected finite numbers")
         lengths = {key: (value.shape[0] if value.ndim else 0) for key, value in traj.items()}
         length = lengths[next(iter(traj))]
         if length == 0 or any(n != length for n in lengths.values()):
@@ -82,9 +96,13 @@ class TaskStorage:
             first_size = min(self.capacity, max(1024, length))
             self.arrays = {k: np.zeros((first_size,) + v.shape[1:], v.dtype) for k, v in traj.items()}
         self.grow(self.num_added + length)
-        slots = (self.num_added + np.arange(length)) % len(next(iter(self.arrays.values())))
+        allocated = len(next(iter(self.arrays.values())))
+        start = self.num_added % allocated
         for key, value in traj.items():
-            self.arrays[key][slots] = value
+            if start + length <= allocated:  # the usual case: one contiguous slice of the ring
+                self.arrays[key][start:start + length] = value
+            else:  # the trajectory wraps around the end of the ring
+                self.arrays[key][(start + np.arange(length)) % allocated] = value
         if self.num_traj == len(self.traj_start):
             for name in ("traj_start", "traj_length", "traj_round", "traj_for_inference"):
                 setattr(self, name, np.resize(getattr(self, name), 2 * self.num_traj))
@@ -103,6 +121,20 @@ class TaskStorage:
         n = self.num_traj
         in_window = inference_window(memory, self.traj_round[:n], self.traj_for_inference[:n], self.round)
         return np.flatnonzero(self.fully_stored() & in_window)
+
+    def rl_trajectories(self, memory):
+        """Indices of the fully stored trajectories in the RL window, or None when it is all stored data."""
+        in_window = rl_window(memory, self.traj_round[:self.num_traj], self.round)
+        return None if in_window is None else np.flatnonzero(self.fully_stored() & in_window)
+
+    def sample_from(self, trajs, n, rng):
+        """Absolute indices of n transitions drawn uniformly over the transitions of trajectories `trajs`,
+        in collection order."""
+        lengths = self.traj_length[trajs]
+        offsets = np.concatenate(([0], np.cumsum(lengths)))
+        picks = np.sort(rng.integers(0, offsets[-1], size=n))
+        which = np.searchsorted(offsets, picks, side="right") - 1
+        return self.traj_start[trajs][which] + picks - offsets[which]
 
     def common_length(self, trajs, task):
         """The length T shared by the trajectories `trajs` (whole-trajectory batches need one T)."""
@@ -130,6 +162,8 @@ class MultiTaskBuffer:
     def storage(self, task, n=1):
         if not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"batch size must be a positive integer, got {n!r}")
+        if isinstance(task, bool) or not isinstance(task, (int, np.integer)):
+            raise ValueError(f"task index must be an integer, got {task!r}")
         if not 0 <= task < len(self.tasks):
             raise ValueError(f"task index {task} out of range [0, {len(self.tasks)})")
         return self.tasks[task]
@@ -142,22 +176,20 @@ class MultiTaskBuffer:
         self.storage(task).add(traj, bool(for_inference))
 
     def sample_transitions(self, task, n, rng):
-        """RL batch: n transitions uniformly over ALL stored transitions of the task (both modes)."""
+        """RL batch: n transitions uniformly over the RL window (long, short: ALL stored transitions)."""
         storage = self.storage(task, n)
-        if storage.size == 0:
-            raise ValueError(f"task {task} has no stored transitions to sample")
-        newest = storage.num_added
-        return storage.gather(rng.integers(newest - storage.size, newest, size=n))
+        trajs = storage.rl_trajectories(self.memory)
+        if storage.size == 0 or (trajs is not None and len(trajs) == 0):
+            raise ValueError(f"task {task}: no stored transitions in the {self.memory}-memory RL window")
+        if trajs is None:  # every stored transition, including those of partly evicted trajectories
+            newest = storage.num_added
+            return storage.gather(rng.integers(newest - storage.size, newest, size=n))
+        return storage.gather(storage.sample_from(trajs, n, rng))
 
     def sample_context(self, task, n, rng):
         """Inference batch: n transitions uniformly over the window, returned in collection order."""
         storage = self.storage(task, n)
-        trajs = self.nonempty_window(task)
-        lengths = storage.traj_length[trajs]
-        offsets = np.concatenate(([0], np.cumsum(lengths)))
-        picks = np.sort(rng.integers(0, offsets[-1], size=n))
-        which = np.searchsorted(offsets, picks, side="right") - 1
-        return storage.gather(storage.traj_start[trajs][which] + picks - offsets[which])
+        return storage.gather(storage.sample_from(self.nonempty_window(task), n, rng))
 
     def sample_trajectories(self, task, n, rng):
         """Inference batch: n whole trajectories from the window (equal lengths), arrays [n, T, ...]."""

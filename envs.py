@@ -9,11 +9,16 @@ Every env carries the same task set in every process (drawn from TASK_SEED), end
 `truncated=True` after `max_episode_steps` steps, never sets `terminated`, and reports
 `info["success"]`, `info["position"]` (agent xy) and, for the sparse tasks, `info["dense_reward"]`.
 The envs are returned bare (no gymnasium wrappers), so these attributes are reachable directly.
+The envs also own the evaluation protocol's env side (SPEC section 6): `derive_seed` gives every env
+its own random stream, `make_test_envs` builds the test-env set, and `env.episode_metrics` turns the
+per-step info of an episode into its metrics, so the algorithm files never branch on the env name.
 """
 
 import math
+import re
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 from gymnasium.envs.mujoco.ant_v5 import AntEnv
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
@@ -22,6 +27,16 @@ ENV_NAMES = ("point", "point-dense", "cheetah", "ant")
 TASK_SEED = 1337  # one fixed draw of the task sets, shared by every run, algorithm and seed
 GOAL_RADIUS = 0.2  # success disc around the goal (point robot and ant)
 VELOCITY_BAND = 0.5  # cheetah's sparse bonus: |v - v*| <= 0.5
+SEED_PURPOSES = ("train", "eval", "test")  # training envs, periodic evaluation, final adaptation test
+
+
+def derive_seed(run_seed, purpose, task=0, run=0):
+    """A seed of its own for every (run seed, purpose, task, run): SeedSequence mixes all four, so no two
+    runs, purposes, tasks or test runs share a random stream (seed + offset schemes overlap)."""
+    if purpose not in SEED_PURPOSES:
+        raise ValueError(f"unknown seed purpose {purpose!r}; expected one of {SEED_PURPOSES}")
+    entropy = [int(run_seed), SEED_PURPOSES.index(purpose), int(task), int(run)]
+    return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0])
 
 
 def semicircle_goals(num_tasks, rng):
@@ -45,10 +60,13 @@ def make_task_sets(name):
 class TaskMixin:
     """Task set, `set_task`/`task`, the horizon and input checks shared by all four envs."""
 
+    step_metric_keys = ("success",)  # the per-step info that episode_metrics needs
+    episode_metric_keys = ("success",)  # what it returns
+
     def init_tasks(self, name, horizon):
         self.train_tasks, self.test_tasks = make_task_sets(name)
         self.max_episode_steps = horizon
-        self.elapsed_steps = 0
+        self.elapsed_steps = None  # None until the first reset
         self._task = self.train_tasks[0].copy()
 
     @property
@@ -59,13 +77,24 @@ class TaskMixin:
         task = np.asarray(task, dtype=np.float64)
         if task.shape != self._task.shape:
             raise ValueError(f"task must have shape {self._task.shape}, got {task.shape}")
+        if not np.isfinite(task).all():
+            raise ValueError(f"task must be finite, got {task}")
         self._task = task.copy()
 
     def checked_action(self, action):
+        if self.elapsed_steps is None:
+            raise ValueError("step() called before reset(): reset the env first")
         action = np.asarray(action, dtype=np.float64)
         if action.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {action.shape}")
-        return np.clip(action, -1.0, 1.0)
+        if not all(map(math.isfinite, action.tolist())):  # (a plain loop: np.isfinite costs 3x on 2 numbers)
+            raise ValueError(f"action must be finite, got {action}")
+        return np.minimum(np.maximum(action, -1.0), 1.0)  # = np.clip for finite actions, at half its cost
+
+    def episode_metrics(self, steps):
+        """Episode metrics from per-step info arrays [..., H] (keys: step_metric_keys): success = the goal
+        region was reached at least once (SPEC section 6)."""
+        return {"success": np.asarray(steps["success"], np.float32).max(-1)}
 
     def tick(self):
         """Count a step; True when the horizon H is reached (a time limit, never a terminal state)."""
@@ -107,15 +136,36 @@ class PointRobotEnv(TaskMixin, gym.Env):
 class SparseHalfCheetahVelEnv(TaskMixin, HalfCheetahEnv):
     """HalfCheetah-v5 running at a target velocity v*: r = -|v - v*| - 0.05||a||^2 + 1[|v - v*| <= 0.5]."""
 
+    step_metric_keys = episode_metric_keys = ("success", "speed_error")
+
     def __init__(self):
         HalfCheetahEnv.__init__(self)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (17,), np.float32)
         self.init_tasks("cheetah", horizon=200)
 
+    def _initialize_simulation(self):
+        """gymnasium's half_cheetah.xml sets the total mass with the compiler attribute `settotalmass`,
+        which MuJoCo 4 deprecates (a warning per model); compile without it and set the same total mass
+        of 14 the way MuJoCo's message advises (identical masses, inertias and derived constants)."""
+        with open(self.fullpath) as file:
+            xml = re.sub(r'\s+settotalmass="14"', "", file.read())
+        model = mujoco.MjModel.from_xml_string(xml)
+        data = mujoco.MjData(model)
+        mujoco.mj_setTotalmass(model, 14.0)
+        mujoco.mj_setConst(model, data)
+        return model, data
+
     def reset(self, *, seed=None, options=None):
         obs, info = super().reset(seed=seed)
         self.elapsed_steps = 0
         return obs.astype(np.float32), info
+
+    def episode_metrics(self, steps):
+        """success = the velocity band held: the mean |v - v*| over the episode's second half is <= 0.5;
+        that mean is also returned as `speed_error` (lower is better)."""
+        errors = np.asarray(steps["speed_error"])
+        speed_error = errors[..., errors.shape[-1] // 2:].mean(-1)
+        return {"success": (speed_error <= VELOCITY_BAND).astype(np.float32), "speed_error": speed_error}
 
     def step(self, action):
         action = self.checked_action(action)
@@ -130,6 +180,7 @@ class SparseHalfCheetahVelEnv(TaskMixin, HalfCheetahEnv):
             "position": np.array([self.data.qpos[0], 0.0]),
             "dense_reward": dense_reward,
             "x_velocity": float(x_velocity),
+            "speed_error": float(speed_error),
         }
         obs = self._get_obs().astype(np.float32)
         return obs, dense_reward + float(success), False, self.tick(), info
@@ -164,6 +215,18 @@ class AntSemiCircleEnv(TaskMixin, AntEnv):
         info = {"success": math.hypot(*offset) <= GOAL_RADIUS, "position": xy}
         obs = self._get_obs().astype(np.float32)
         return obs, reward, False, self.tick(), info
+
+
+def make_test_envs(name, seed, purpose, runs):
+    """The test-env set: one env per (test task, run), task-major (env i is task i // runs), each seeded
+    by derive_seed(seed, purpose, task, run); purpose "eval" (periodic) or "test" (final test)."""
+    test_envs = []
+    for task in range(len(make_task_sets(name)[1])):
+        for run in range(runs):
+            env = make_env(name, seed=derive_seed(seed, purpose, task, run))
+            env.set_task(env.test_tasks[task])
+            test_envs.append(env)
+    return test_envs
 
 
 def make_env(name, seed=None):

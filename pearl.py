@@ -4,8 +4,9 @@
 
 The memory strategy (SPEC section 3) acts only inside `MultiTaskBuffer`: with `--memory short` the
 encoder's context comes from a task's latest collection round, with `--memory long` from its whole
-history. The RL batch is the same in both modes. Everything below reads top to bottom: arguments,
-networks, losses, data collection, evaluation, training loop.
+history; the RL batch holds all of a task's data in both, and only its latest round in `short-all`.
+Everything below reads top to bottom: arguments, networks, losses, data collection, evaluation,
+training loop.
 """
 
 import argparse
@@ -23,18 +24,19 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from buffers import MultiTaskBuffer
-from envs import ENV_NAMES, make_env
+from buffers import MEMORY_MODES, MultiTaskBuffer
+from envs import ENV_NAMES, derive_seed, make_env, make_test_envs
 
 # Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
 # reward_scale multiplies rewards in the Bellman target (oyster): with alpha it sets the entropy weight
 # (effective alpha = alpha / reward_scale), and it sets the critic loss against the KL term.
 ENV_DEFAULTS = {
-    "point": dict(iterations=150, reward_scale=10.0, alpha=1.0, updates_per_iter=300, tasks_per_iter=5),
-    "point-dense": dict(iterations=300, reward_scale=10.0, alpha=1.0, updates_per_iter=300, tasks_per_iter=5),
-    "cheetah": dict(iterations=200, reward_scale=5.0, alpha=1.0, updates_per_iter=500, tasks_per_iter=5),
-    "ant": dict(iterations=200, reward_scale=5.0, alpha=1.0, updates_per_iter=500, tasks_per_iter=5),
+    "point": dict(iterations=150, reward_scale=10.0, alpha=1.0, rl_updates_per_iter=300, tasks_per_iter=5),
+    "point-dense": dict(iterations=300, reward_scale=10.0, alpha=1.0, rl_updates_per_iter=300, tasks_per_iter=5),
+    "cheetah": dict(iterations=200, reward_scale=5.0, alpha=1.0, rl_updates_per_iter=500, tasks_per_iter=5),
+    "ant": dict(iterations=200, reward_scale=5.0, alpha=1.0, rl_updates_per_iter=500, tasks_per_iter=5),
 }
+EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads")  # what --eval-only takes from the command line
 
 
 def positive_int(text):
@@ -44,73 +46,118 @@ def positive_int(text):
     return value
 
 
+def non_negative_int(text):
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
+    return value
+
+
 def positive_float(text):
     value = float(text)
-    if not value > 0:
+    if not value > 0 or not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """--help shows every default; the per-env ones (default None) are in the table at the end."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False, argparse.SUPPRESS):
+            return action.help
+        return f"{action.help} (default: {action.default})"
+
+
+def defaults_table():
+    keys = list(next(iter(ENV_DEFAULTS.values())))
+    rows = [["env"] + keys] + [[env] + [values[k] for k in keys] for env, values in ENV_DEFAULTS.items()]
+    widths = [max(len(str(row[i])) for row in rows) + 2 for i in range(len(keys) + 1)]
+    return "per-env defaults (used where the flag is not given):\n" + "\n".join(
+        "  " + "".join(str(cell).ljust(width) for cell, width in zip(row, widths)) for row in rows)
+
+
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", choices=ENV_NAMES, default="point")
-    p.add_argument("--memory", choices=("long", "short"), default="short")
-    p.add_argument("--seed", type=int, default=0)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter, epilog=defaults_table())
+    p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
+    p.add_argument("--memory", choices=MEMORY_MODES, default="short", help="memory of the inference data")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="run seed (tune on >= 100; study seeds 0-4)")
     p.add_argument("--iterations", type=positive_int, help="training iterations (per-env default)")
-    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu", help="torch device")
     p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads (1 for parallel runs)")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test from a model.pt")
     # Model
-    p.add_argument("--encoder", choices=("mlp", "gru"), default="mlp")
-    p.add_argument("--latent-dim", type=positive_int, default=5)
+    p.add_argument("--encoder", choices=("mlp", "gru"), default="mlp",
+                   help="mlp: product of per-transition Gaussians; gru: a GRU over the context in order")
+    p.add_argument("--latent-dim", type=positive_int, default=5, help="size of z")
     p.add_argument("--hidden", type=positive_int, default=128, help="width of the SAC networks")
-    p.add_argument("--encoder-hidden", type=positive_int, default=128)
+    p.add_argument("--encoder-hidden", type=positive_int, default=128, help="width of the context encoder")
     # SAC and the KL term
-    p.add_argument("--lr", type=positive_float, default=3e-4)
-    p.add_argument("--gamma", type=positive_float, default=0.99)
+    p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of every network")
+    p.add_argument("--gamma", type=positive_float, default=0.99, help="discount")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
     p.add_argument("--reward-scale", type=positive_float, help="reward multiplier in the critic (per-env default)")
     p.add_argument("--alpha", type=positive_float, help="entropy temperature (per-env default)")
     p.add_argument("--autotune", action="store_true", help="learn alpha towards entropy -act_dim")
-    p.add_argument("--kl-lambda", type=float, default=0.1)
+    p.add_argument("--kl-lambda", type=float, default=0.1, help="weight of KL(q(z|c) || N(0, I)) in the loss")
     p.add_argument("--dense-critic", action="store_true", help="critic learns from the dense reward (oyster)")
     # Data collection and updates, per iteration
     p.add_argument("--initial-episodes", type=positive_int, default=2, help="prior episodes per train task, iter 0")
-    p.add_argument("--tasks-per-iter", type=positive_int)
+    p.add_argument("--tasks-per-iter", type=positive_int, help="train tasks given new data per iteration (per-env default)")
     # Oyster's split (e.g. 400 prior / 0 posterior / 600 RL-only steps): the context holds z ~ prior
     # episodes, the same kind of data the first posterior at meta-test is inferred from.
-    p.add_argument("--prior-episodes", type=int, default=2, help="episodes with z ~ prior per task")
-    p.add_argument("--posterior-episodes", type=int, default=0, help="episodes with z ~ posterior per task")
-    p.add_argument("--rl-episodes", type=int, default=2, help="posterior episodes kept out of the context")
-    p.add_argument("--updates-per-iter", type=positive_int)
+    p.add_argument("--prior-episodes", type=non_negative_int, default=2, help="episodes with z ~ prior per task")
+    p.add_argument("--posterior-episodes", type=non_negative_int, default=0, help="episodes with z ~ posterior per task")
+    p.add_argument("--rl-episodes", type=non_negative_int, default=2, help="posterior episodes kept out of the context")
+    p.add_argument("--rl-updates-per-iter", type=positive_int, help="gradient steps per iteration (per-env default)")
     p.add_argument("--meta-batch", type=positive_int, default=8, help="tasks per gradient step")
     p.add_argument("--batch-size", type=positive_int, default=128, help="RL transitions per task")
     p.add_argument("--context-size", type=positive_int, default=64, help="context transitions per task")
-    p.add_argument("--buffer-capacity", type=positive_int, default=100_000, help="transitions per task")
+    p.add_argument("--buffer-capacity", type=positive_int, default=100_000, help="transitions per task (FIFO)")
     # Evaluation
-    p.add_argument("--eval-every", type=positive_int, default=10)
-    p.add_argument("--eval-runs", type=positive_int, default=1)
-    p.add_argument("--eval-episodes", type=positive_int, default=5)
+    p.add_argument("--eval-every", type=positive_int, default=10, help="iterations between periodic evaluations")
+    p.add_argument("--eval-runs", type=positive_int, default=1, help="runs per test task in a periodic evaluation")
+    p.add_argument("--eval-episodes", type=positive_int, default=5, help="episodes per test run")
     p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 4, "
                    "paper 40; with --eval-only the checkpoint's)")
     args = p.parse_args(argv)
-    if args.final_runs is None and not args.eval_only:
-        args.final_runs = 4
-    for key, value in ENV_DEFAULTS[args.env].items():
-        if getattr(args, key) is None:
-            setattr(args, key, value)
-    if min(args.prior_episodes, args.posterior_episodes, args.rl_episodes) < 0:
-        p.error("episode counts must be >= 0")
-    if args.prior_episodes + args.posterior_episodes == 0:
-        p.error("the context needs data: --prior-episodes + --posterior-episodes must be >= 1")
-    if not 0 < args.gamma <= 1 or not 0 < args.tau <= 1 or args.kl_lambda < 0:
-        p.error("need 0 < gamma <= 1, 0 < tau <= 1 and kl-lambda >= 0")
+    if args.eval_only:
+        p.set_defaults(**dict.fromkeys(vars(args), None))  # a second parse tells which flags were given
+        given = [key for key, value in vars(p.parse_args(argv)).items() if value is not None]
+        ignored = ["--" + key.replace("_", "-") for key in given if key not in EVAL_ONLY_FLAGS]
+        if ignored:
+            p.error(f"--eval-only uses the checkpoint's settings; {', '.join(ignored)} would be ignored "
+                    "(it takes only --final-runs, --device and --threads)")
+    else:
+        check_args(p, args)
     if args.device == "auto":
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda requested but CUDA is not available")
     return p, args
+
+
+def check_args(p, args):
+    """Resolve the per-env defaults and reject settings that would fail later, before any run folder exists."""
+    if args.final_runs is None:
+        args.final_runs = 4
+    for key, value in ENV_DEFAULTS[args.env].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    env = make_env(args.env)
+    num_train_tasks, horizon = len(env.train_tasks), env.max_episode_steps
+    if args.prior_episodes + args.posterior_episodes == 0:
+        p.error("the context needs data: --prior-episodes + --posterior-episodes must be >= 1")
+    if max(args.meta_batch, args.tasks_per_iter) > num_train_tasks:
+        p.error(f"--meta-batch {args.meta_batch} and --tasks-per-iter {args.tasks_per_iter} must be <= "
+                f"the {num_train_tasks} train tasks of {args.env}")
+    one_round = max(args.initial_episodes, args.prior_episodes + args.posterior_episodes + args.rl_episodes) * horizon
+    if args.buffer_capacity < one_round:
+        p.error(f"--buffer-capacity {args.buffer_capacity} is below one collection round of a task "
+                f"({one_round} transitions): the round would evict its own data")
+    if not 0 < args.gamma <= 1 or not 0 < args.tau <= 1 or not 0 <= args.kl_lambda < math.inf:
+        p.error("need 0 < gamma <= 1, 0 < tau <= 1 and kl-lambda >= 0")
 
 
 # ----------------------------------------------------------------------------- networks
@@ -198,26 +245,33 @@ class Agent(nn.Module):
         self.log_alpha = nn.Parameter(torch.tensor(math.log(args.alpha)))
 
 
+def as_tensors(batch, device):
+    return {k: torch.as_tensor(v, dtype=torch.float32, device=device) for k, v in batch.items()}
+
+
 def context_tensor(batch, device):
     """Stack (s, a, r, s') into the encoder's input [..., ctx_dim]."""
     parts = [batch["obs"], batch["action"], batch["reward"][..., None], batch["next_obs"]]
     return torch.as_tensor(np.concatenate(parts, axis=-1), dtype=torch.float32, device=device)
 
 
+def stack_contexts(contexts, device):
+    """Per-task context batches (dicts of [N, ...]) -> the encoder's input [tasks, N, ctx_dim]."""
+    return context_tensor({k: np.stack([c[k] for c in contexts]) for k in contexts[0]}, device)
+
+
 # ----------------------------------------------------------------------------- losses
-def update(agent, optimizers, buffer, args, rng, target_entropy):
+def sac_update(agent, optimizers, buffer, args, rng, target_entropy):
     """One gradient step on a meta-batch of train tasks; returns the losses as floats."""
-    device = args.device
     tasks = rng.choice(len(buffer.tasks), size=args.meta_batch, replace=False)
-    context = [buffer.sample_context(t, args.context_size, rng) for t in tasks]
-    context = context_tensor({k: np.stack([c[k] for c in context]) for k in context[0]}, device)
+    context = stack_contexts([buffer.sample_context(t, args.context_size, rng) for t in tasks], args.device)
     rl = [buffer.sample_transitions(t, args.batch_size, rng) for t in tasks]
-    rl = {k: torch.as_tensor(np.concatenate([b[k] for b in rl]), device=device) for k in rl[0]}
+    rl = as_tensors({k: np.concatenate([b[k] for b in rl]) for k in rl[0]}, args.device)
     reward = args.reward_scale * (rl["dense_reward"] if args.dense_critic else rl["reward"])
 
     # Posterior over z per task, one sample per task shared by all of that task's RL transitions.
     mu, var = agent.encoder(context)
-    z = (mu + var.sqrt() * torch.randn_like(mu)).repeat_interleave(args.batch_size, dim=0)
+    z = sample_z(mu, var).repeat_interleave(args.batch_size, dim=0)
     kl = kl_to_standard_normal(mu, var).sum()  # summed over the meta-batch's tasks, as in oyster
     alpha = agent.log_alpha.exp().detach()
 
@@ -260,24 +314,20 @@ def update(agent, optimizers, buffer, args, rng, target_entropy):
 def run_episode(agent, envs, z, deterministic, device):
     """One episode in every env in lockstep, z fixed per env; arrays [n_envs, H, ...]."""
     obs = np.stack([env.reset()[0] for env in envs])
-    horizon = envs[0].max_episode_steps
-    keys = ("obs", "action", "reward", "dense_reward", "next_obs", "done", "success", "position", "speed_error")
-    steps = {key: [] for key in keys}
-    for _ in range(horizon):
+    steps = {}
+    for _ in range(envs[0].max_episode_steps):
         actor_in = torch.cat([torch.as_tensor(obs, device=device), z], -1)
         action = agent.actor(actor_in, deterministic)[0].cpu().numpy()
         results = [env.step(a) for env, a in zip(envs, action)]
         next_obs = np.stack([r[0] for r in results])
         infos = [r[4] for r in results]
-        steps["obs"].append(obs)
-        steps["action"].append(action)
-        steps["reward"].append([r[1] for r in results])
-        steps["dense_reward"].append([i.get("dense_reward", r[1]) for r, i in zip(results, infos)])
-        steps["next_obs"].append(next_obs)
-        steps["done"].append([r[2] for r in results])  # terminated: always False in our tasks
-        steps["success"].append([i["success"] for i in infos])
-        steps["position"].append([i["position"] for i in infos])
-        steps["speed_error"].append([abs(i.get("x_velocity", 0.0) - env.task[0]) for i, env in zip(infos, envs)])
+        record = {"obs": obs, "action": action, "reward": [r[1] for r in results],
+                  "dense_reward": [i.get("dense_reward", r[1]) for r, i in zip(results, infos)],
+                  "next_obs": next_obs, "done": [r[2] for r in results],  # terminated: always False here
+                  "position": [i["position"] for i in infos]}
+        record.update({key: [i[key] for i in infos] for key in envs[0].step_metric_keys})
+        for key, value in record.items():
+            steps.setdefault(key, []).append(value)
         obs = next_obs
     return {key: np.asarray(value, np.float32).swapaxes(0, 1) for key, value in steps.items()}
 
@@ -287,8 +337,9 @@ def transitions(episode, i):
     return {k: episode[k][i] for k in ("obs", "action", "reward", "dense_reward", "next_obs", "done")}
 
 
-def sample_z(mu, var):
-    return mu + var.sqrt() * torch.randn_like(mu)
+def sample_z(mu, var, generator=None):
+    """z = mu + sigma * eps; evaluation passes its own generator so it never draws from the training RNG."""
+    return mu + var.sqrt() * torch.randn(mu.shape, generator=generator, device=mu.device)
 
 
 def prior(n, latent_dim, device):
@@ -299,14 +350,15 @@ def collect(agent, envs, tasks, buffer, phases, args, rng):
     """Data for `tasks` (one env each), one episode per phase: ("prior" | "posterior", for_inference)."""
     for env, task in zip(envs, tasks):
         env.set_task(env.train_tasks[task])
-        buffer.start_collection(task)  # short memory forgets the task's older context here
+        buffer.start_collection(task)  # the memory acts here: short memory forgets the task's older context
     for source, for_inference in phases:
-        if source == "prior":
-            mu, var = prior(len(tasks), args.latent_dim, args.device)
-        else:
-            context = [buffer.sample_context(t, args.context_size, rng) for t in tasks]
-            with torch.no_grad():
-                mu, var = agent.encoder(context_tensor({k: np.stack([c[k] for c in context]) for k in context[0]}, args.device))
+        mu, var = prior(len(tasks), args.latent_dim, args.device)
+        if source == "posterior":  # a task with no context in its window yet starts from the prior (oyster)
+            ready = [i for i, task in enumerate(tasks) if buffer.num_inference_transitions(task) > 0]
+            if ready:
+                contexts = [buffer.sample_context(tasks[i], args.context_size, rng) for i in ready]
+                with torch.no_grad():
+                    mu[ready], var[ready] = agent.encoder(stack_contexts(contexts, args.device))
         episode = run_episode(agent, envs[:len(tasks)], sample_z(mu, var), deterministic=False, device=args.device)
         for i, task in enumerate(tasks):
             buffer.add_trajectory(task, transitions(episode, i), for_inference=for_inference)
@@ -315,64 +367,65 @@ def collect(agent, envs, tasks, buffer, phases, args, rng):
 
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def adaptation_test(agent, envs, num_tasks, num_episodes, device, env_name):
+def adaptation_test(agent, test_envs, runs, num_episodes, device, generator):
     """Meta-test (SPEC section 6): episode 1 with z ~ prior, then z ~ posterior of all transitions so far.
 
-    `envs` holds num_tasks x runs envs (task-major); all runs are batched through the networks."""
-    runs = len(envs) // num_tasks
-    mu, var = prior(len(envs), agent.encoder.latent_dim, device)
-    context, returns, success, positions = [], [], [], []
+    `test_envs` holds tasks x runs envs (task-major, envs.make_test_envs); all runs are batched."""
+    mu, var = prior(len(test_envs), agent.encoder.latent_dim, device)
+    context, episodes = [], []
     for _ in range(num_episodes):
-        episode = run_episode(agent, envs, sample_z(mu, var), deterministic=True, device=device)
+        episode = run_episode(agent, test_envs, sample_z(mu, var, generator), deterministic=True, device=device)
         context.append(context_tensor(episode, device))
         mu, var = agent.encoder(torch.cat(context, dim=1))
-        returns.append(episode["reward"].sum(1))
-        if env_name == "cheetah":  # the cheetah's metric: mean |v - v*| over the episode's second half
-            success.append(episode["speed_error"][:, episode["speed_error"].shape[1] // 2:].mean(1))
-        else:
-            success.append(episode["success"].max(1))
-        positions.append(episode["position"])
-    shape = (num_tasks, runs, num_episodes)
-    return {
-        "returns": np.stack(returns, -1).reshape(shape),
-        "success": np.stack(success, -1).reshape(shape),
-        "latents": mu.cpu().numpy().reshape(num_tasks, runs, -1),
-        "positions": np.stack(positions, 1).reshape(shape + positions[0].shape[1:]),
-    }
+        episodes.append(dict(test_envs[0].episode_metrics(episode), returns=episode["reward"].sum(1),
+                             positions=episode["position"]))
+    shape = (len(test_envs) // runs, runs, num_episodes)  # [tasks, runs, episodes]
+    result = {key: np.stack([e[key] for e in episodes], 1).reshape(shape + episodes[0][key].shape[1:])
+              for key in episodes[0]}
+    result["latents"] = mu.cpu().numpy().reshape(shape[0], runs, -1)
+    return result
 
 
-def make_test_envs(args, runs, seed):
-    """One env per (test task, run), each seeded so that an evaluation is reproducible."""
-    envs = []
-    for task_index in range(20):
-        for run in range(runs):
-            env = make_env(args.env, seed=seed + 1000 * task_index + run)
-            env.set_task(env.test_tasks[task_index])
-            envs.append(env)
-    return envs
+def evaluate(agent, args, purpose, runs):
+    """The adaptation test on fresh test envs with its own seeds and z-noise (never the training RNG)."""
+    test_envs = make_test_envs(args.env, args.seed, purpose, runs)
+    generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose))
+    result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device, generator)
+    result["tasks"] = test_envs[0].test_tasks
+    return result
 
 
-def final_test(agent, args, run_dir, name="adaptation.npz"):
-    torch.manual_seed(args.seed + 999)
-    envs = make_test_envs(args, args.final_runs, seed=10_000 + args.seed)
-    result = adaptation_test(agent, envs, len(envs[0].test_tasks), args.eval_episodes, args.device, args.env)
-    result["tasks"] = envs[0].test_tasks
-    np.savez(run_dir / name, **result)
-    print("final adaptation, return per episode:", " ".join(f"{r:.2f}" for r in result["returns"].mean((0, 1))))
-    print("final adaptation, success per episode:", " ".join(f"{s:.3f}" for s in result["success"].mean((0, 1))))
+def final_test(agent, args, path):
+    """The final adaptation test (SPEC section 6), saved compressed to `path`."""
+    result = evaluate(agent, args, "test", args.final_runs)
+    np.savez_compressed(path, **result)
+    for key in ("returns", "success", "speed_error"):
+        if key in result:
+            print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
+    print(f"wrote {path}")
     return result
 
 
 # ----------------------------------------------------------------------------- run folder
-def make_run_dir(args):
+def make_run_dir(parser, args, algo):
+    """A new folder <out>/<env>__<algo>__<memory>__s<seed>__<unix time>; never an existing one."""
+    out = Path(args.out)
+    if out.is_symlink() and not out.exists():
+        parser.error(f"--out {out} is a dangling symlink")
+    if out.exists() and not out.is_dir():
+        parser.error(f"--out {out} exists and is not a directory")
     stamp = int(time.time())
-    while True:
-        run_dir = Path(args.out) / f"{args.env}__pearl__{args.memory}__s{args.seed}__{stamp}"
-        try:
-            run_dir.mkdir(parents=True)  # never reuse a folder: another run's results stay intact
-            return run_dir
-        except FileExistsError:
-            stamp += 1
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        while True:
+            run_dir = out / f"{args.env}__{algo}__{args.memory}__s{args.seed}__{stamp}"
+            try:
+                run_dir.mkdir()  # never reuse a folder: another run's results stay intact
+                return run_dir
+            except FileExistsError:
+                stamp += 1
+    except OSError as error:
+        parser.error(f"--out {out} is not writable ({error.strerror or error})")
 
 
 def library_versions():
@@ -380,13 +433,21 @@ def library_versions():
             "mujoco": mujoco.__version__, "python": sys.version.split()[0]}
 
 
-def eval_only(parser, args):
+def eval_only(parser, args, algo):
+    """--eval-only PATH: rebuild the agent from a checkpoint and re-run the final test next to it."""
     path = Path(args.eval_only)
     if not path.is_file():
         parser.error(f"--eval-only: checkpoint file {path} does not exist")
-    checkpoint = torch.load(path, map_location=args.device, weights_only=False)
-    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != "pearl":
-        parser.error(f"--eval-only: {path} is not a pearl.py checkpoint (algo={checkpoint.get('algo')!r})")
+    try:  # weights_only: tensors and plain data only, so opening a file cannot run code
+        checkpoint = torch.load(path, map_location=args.device, weights_only=True)
+    except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
+        parser.error(f"--eval-only: {path} is not a readable checkpoint ({type(error).__name__})")
+    if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == algo
+            and isinstance(checkpoint.get("config"), dict) and isinstance(checkpoint.get("model"), dict)):
+        parser.error(f"--eval-only: {path} is not a {algo}.py checkpoint (a dict with algo, config and model)")
+    missing = sorted(set(vars(args)) - set(checkpoint["config"]))
+    if missing:
+        parser.error(f"--eval-only: the config in {path} lacks {', '.join(missing)}")
     saved = argparse.Namespace(**checkpoint["config"])
     saved.device, saved.final_runs = args.device, args.final_runs or saved.final_runs
     env = make_env(saved.env)
@@ -395,8 +456,11 @@ def eval_only(parser, args):
         agent.load_state_dict(checkpoint["model"])
     except RuntimeError as error:
         parser.error(f"--eval-only: {path} does not match the network built from its config: {error}")
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return final_test(agent, saved, path.parent, name=f"adaptation_eval_{stamp}_{time.time_ns()}.npz")
+    return final_test(agent, saved, path.parent / f"adaptation_eval_{time.time_ns()}.npz")
+
+
+def mean_losses(losses):
+    return {key: float(np.mean([loss[key] for loss in losses])) for key in losses[0]}
 
 
 # ----------------------------------------------------------------------------- training loop
@@ -404,14 +468,16 @@ def main(argv=None):
     parser, args = parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.eval_only:
-        return eval_only(parser, args)
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
-    run_dir = make_run_dir(args)
-    config = dict(vars(args), algo="pearl", versions=library_versions())
+        return eval_only(parser, args, "pearl")
+    run_dir = make_run_dir(parser, args, "pearl")
+    command_line = sys.argv[1:] if argv is None else list(argv)  # analyze.py plan matches runs by their flags
+    config = dict(vars(args), algo="pearl", versions=library_versions(), command_line=command_line)
     (run_dir / "config.json").write_text(json.dumps(config, indent=2))
+    print("config:", " ".join(f"{key}={value}" for key, value in vars(args).items()), flush=True)
+    torch.manual_seed(args.seed)  # the training RNGs; evaluation has its own (see evaluate)
+    rng = np.random.default_rng(args.seed)
 
-    envs = [make_env(args.env, seed=args.seed + i) for i in range(args.tasks_per_iter)]
+    envs = [make_env(args.env, seed=derive_seed(args.seed, "train", run=i)) for i in range(args.tasks_per_iter)]
     train_tasks = envs[0].train_tasks
     obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
     agent = Agent(obs_dim, act_dim, args).to(args.device)
@@ -421,20 +487,14 @@ def main(argv=None):
         "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
     }
     buffer = MultiTaskBuffer(len(train_tasks), memory=args.memory, capacity=args.buffer_capacity)
-    eval_envs = make_test_envs(args, args.eval_runs, seed=20_000 + args.seed)
     target_entropy = -float(act_dim)
     initial_phases = [("prior", True)] * args.initial_episodes
     phases = [("prior", True)] * args.prior_episodes + [("posterior", True)] * args.posterior_episodes
     phases += [("posterior", False)] * args.rl_episodes  # RL-only: kept out of the context (oyster)
+    eval_metrics = {"return": "returns", **{key: key for key in envs[0].episode_metric_keys}}  # column: result key
+    eval_columns = [f"eval_{name}_ep{e + 1}" for name in eval_metrics for e in range(args.eval_episodes)]
 
-    columns = ["iteration", "env_steps", "updates", "wall_time_s", "q_loss", "actor_loss", "kl", "alpha",
-               "context_window_max"]
-    columns += [f"eval_return_ep{e + 1}" for e in range(args.eval_episodes)]
-    columns += [f"eval_success_ep{e + 1}" for e in range(args.eval_episodes)]
-    progress_file = open(run_dir / "progress.csv", "w", newline="")
-    progress = csv.DictWriter(progress_file, fieldnames=columns)
-    progress.writeheader()
-
+    progress_file, progress = open(run_dir / "progress.csv", "w", newline=""), None
     start, env_steps, updates, last_eval = time.time(), 0, 0, "-"
     for iteration in range(args.iterations):
         # Data collection (oyster): at iteration 0 every train task gets prior episodes, so that every
@@ -446,20 +506,22 @@ def main(argv=None):
         tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
         env_steps += collect(agent, envs, tasks, buffer, phases, args, rng)
 
-        losses = [update(agent, optimizers, buffer, args, rng, target_entropy) for _ in range(args.updates_per_iter)]
-        updates += len(losses)
-        row = {key: float(np.mean([loss[key] for loss in losses])) for key in losses[0]}
-        row.update(iteration=iteration, env_steps=env_steps, updates=updates, wall_time_s=round(time.time() - start, 2),
-                   context_window_max=max(buffer.num_inference_transitions(t) for t in range(len(train_tasks))))
+        losses = mean_losses([sac_update(agent, optimizers, buffer, args, rng, target_entropy)
+                              for _ in range(args.rl_updates_per_iter)])
+        updates += args.rl_updates_per_iter
+        row = dict(iteration=iteration, env_steps=env_steps, updates=updates, wall_time_s=round(time.time() - start, 2),
+                   **losses, inference_window_max=max(map(buffer.num_inference_transitions, range(len(train_tasks)))))
         if (iteration + 1) % args.eval_every == 0 or iteration == args.iterations - 1:
-            result = adaptation_test(agent, eval_envs, 20, args.eval_episodes, args.device, args.env)
-            for e in range(args.eval_episodes):
-                row[f"eval_return_ep{e + 1}"] = float(result["returns"][..., e].mean())
-                row[f"eval_success_ep{e + 1}"] = float(result["success"][..., e].mean())
+            result = evaluate(agent, args, "eval", args.eval_runs)
+            row.update({f"eval_{name}_ep{e + 1}": float(result[key][..., e].mean())
+                        for name, key in eval_metrics.items() for e in range(args.eval_episodes)})
             last_eval = " ".join(f"{r:.1f}" for r in result["returns"].mean((0, 1)))
+        if progress is None:  # the columns are the first row's keys, so a new loss is one line in sac_update
+            progress = csv.DictWriter(progress_file, fieldnames=list(row) + [c for c in eval_columns if c not in row])
+            progress.writeheader()
         progress.writerow(row)
         progress_file.flush()
-        bad = [key for key in ("q_loss", "actor_loss", "kl") if not math.isfinite(row[key])]
+        bad = [key for key, value in losses.items() if not math.isfinite(value)]
         if bad:
             progress_file.close()
             sys.exit(f"error: non-finite {bad[0]} at iteration {iteration}; stopping (run folder {run_dir} kept)")
@@ -470,7 +532,7 @@ def main(argv=None):
     progress_file.close()
 
     torch.save({"algo": "pearl", "config": vars(args), "model": agent.state_dict()}, run_dir / "model.pt")
-    final_test(agent, args, run_dir)
+    final_test(agent, args, run_dir / "adaptation.npz")
     print(f"run folder: {run_dir}")
     return run_dir
 

@@ -5,8 +5,9 @@
 A GRU encoder turns the history (a, r, s') into a belief q(z | tau_:t), carried across the episodes of
 a BAMDP rollout; a reward decoder trains it through the ELBO; SAC acts on s + belief. The memory
 strategy acts only inside `MultiTaskBuffer`: with `--memory short` the VAE trains on a task's latest
-rollouts, with `--memory long` on its whole history; the RL batch is the same in both modes. Reads top
-to bottom like pearl.py: arguments, networks, losses, data collection, evaluation, training loop.
+rollouts, with `--memory long` on its whole history; the RL batch holds all of a task's data in both,
+and only its latest round in `short-all`. Reads top to bottom like pearl.py: arguments, networks,
+losses, data collection, evaluation, training loop.
 """
 
 import argparse
@@ -24,8 +25,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from buffers import MultiTaskBuffer
-from envs import ENV_NAMES, make_env
+from buffers import MEMORY_MODES, MultiTaskBuffer
+from envs import ENV_NAMES, derive_seed, make_env, make_test_envs
 
 # Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
 ENV_DEFAULTS = {
@@ -34,6 +35,7 @@ ENV_DEFAULTS = {
     "cheetah": dict(iterations=60, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25, tasks_per_iter=3),
     "ant": dict(iterations=60, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25, tasks_per_iter=3),
 }
+EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads")  # what --eval-only takes from the command line
 
 
 def positive_int(text):
@@ -43,68 +45,119 @@ def positive_int(text):
     return value
 
 
+def non_negative_int(text):
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
+    return value
+
+
 def positive_float(text):
     value = float(text)
-    if not value > 0:
+    if not value > 0 or not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
     return value
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """--help shows every default; the per-env ones (default None) are in the table at the end."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False, argparse.SUPPRESS):
+            return action.help
+        return f"{action.help} (default: {action.default})"
+
+
+def defaults_table():
+    keys = list(next(iter(ENV_DEFAULTS.values())))
+    rows = [["env"] + keys] + [[env] + [values[k] for k in keys] for env, values in ENV_DEFAULTS.items()]
+    widths = [max(len(str(row[i])) for row in rows) + 2 for i in range(len(keys) + 1)]
+    return "per-env defaults (used where the flag is not given):\n" + "\n".join(
+        "  " + "".join(str(cell).ljust(width) for cell, width in zip(row, widths)) for row in rows)
+
+
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", choices=ENV_NAMES, default="point")
-    p.add_argument("--memory", choices=("long", "short"), default="long")
-    p.add_argument("--seed", type=int, default=0)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter, epilog=defaults_table())
+    p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
+    p.add_argument("--memory", choices=MEMORY_MODES, default="long", help="memory of the inference data")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="run seed (tune on >= 100; study seeds 0-4)")
     p.add_argument("--iterations", type=positive_int, help="training iterations (per-env default)")
-    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu", help="torch device")
     p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads (1 for parallel runs)")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test from a model.pt")
     # Model
-    p.add_argument("--latent-dim", type=positive_int, default=5)
+    p.add_argument("--latent-dim", type=positive_int, default=5, help="size of the belief's mean and log variance")
     p.add_argument("--hidden", type=positive_int, default=128, help="width of the SAC networks")
     p.add_argument("--encoder-hidden", type=positive_int, default=128, help="GRU hidden size")
     # SAC and the ELBO
-    p.add_argument("--lr", type=positive_float, default=3e-4)
-    p.add_argument("--vae-lr", type=positive_float, default=1e-3)
-    p.add_argument("--gamma", type=positive_float, default=0.99)
+    p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor, critic and alpha")
+    p.add_argument("--vae-lr", type=positive_float, default=1e-3, help="Adam learning rate of encoder and decoder")
+    p.add_argument("--gamma", type=positive_float, default=0.99, help="discount")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
     p.add_argument("--alpha", type=positive_float, help="entropy temperature (per-env default)")
     p.add_argument("--autotune", action="store_true", help="learn alpha towards entropy -act_dim")
-    # The reconstruction term is a mean over decoded steps (VariBAD's code sums them), so the KL weight is
-    # about 1 / T of VariBAD's kl_weight = 1; at 0.1 the belief collapsed to the prior on `point`.
+    # The reconstruction term is a mean over decoded steps (as in BOReL). BOReL's point robot uses a KL
+    # weight of 0.1; in our early runs the belief collapsed to the prior with it, hence 0.01 (README).
     p.add_argument("--kl-weight", type=float, default=0.01, help="weight of KL(q_t || q_t-1) in the ELBO")
-    p.add_argument("--elbo-terms", type=int, default=20, help="belief steps t decoded per rollout (0: all)")
+    p.add_argument("--elbo-terms", type=non_negative_int, default=20,
+                   help="belief steps t decoded per rollout (0: all)")
     p.add_argument("--stale-beliefs", action="store_true",
                    help="SAC uses the beliefs computed at collection time (BOReL) instead of refreshed ones")
     # Data collection and updates, per iteration
     p.add_argument("--episodes-per-task", type=positive_int, default=2, help="episodes of one BAMDP rollout")
-    p.add_argument("--tasks-per-iter", type=positive_int)
-    p.add_argument("--rl-updates-per-iter", type=positive_int)
-    p.add_argument("--vae-updates-per-iter", type=positive_int)
+    p.add_argument("--initial-rollouts", type=positive_int, default=1,
+                   help="random-action rollouts per train task at iteration 0 (BOReL: 5)")
+    p.add_argument("--rollouts-per-task", type=positive_int, default=1,
+                   help="rollouts per sampled task and iteration (BOReL: 5)")
+    p.add_argument("--tasks-per-iter", type=positive_int, help="train tasks given new data per iteration (per-env default)")
+    p.add_argument("--rl-updates-per-iter", type=positive_int, help="SAC steps per iteration (per-env default)")
+    p.add_argument("--vae-updates-per-iter", type=positive_int, help="ELBO steps per iteration (per-env default)")
     p.add_argument("--meta-batch", type=positive_int, default=8, help="tasks per SAC step")
     p.add_argument("--batch-size", type=positive_int, default=128, help="RL transitions per task")
     p.add_argument("--vae-batch", type=positive_int, default=16, help="rollouts per VAE step")
-    p.add_argument("--buffer-capacity", type=positive_int, default=100_000, help="transitions per task")
+    p.add_argument("--buffer-capacity", type=positive_int, default=100_000, help="transitions per task (FIFO)")
     # Evaluation
-    p.add_argument("--eval-every", type=positive_int, default=10)
-    p.add_argument("--eval-runs", type=positive_int, default=1)
-    p.add_argument("--eval-episodes", type=positive_int, default=5)
+    p.add_argument("--eval-every", type=positive_int, default=10, help="iterations between periodic evaluations")
+    p.add_argument("--eval-runs", type=positive_int, default=1, help="runs per test task in a periodic evaluation")
+    p.add_argument("--eval-episodes", type=positive_int, default=5, help="episodes per test run")
     p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 4, "
                    "paper 40; with --eval-only the checkpoint's)")
     args = p.parse_args(argv)
-    if args.final_runs is None and not args.eval_only:
-        args.final_runs = 4
-    for key, value in ENV_DEFAULTS[args.env].items():
-        if getattr(args, key) is None:
-            setattr(args, key, value)
-    if not 0 < args.gamma <= 1 or not 0 < args.tau <= 1 or args.kl_weight < 0 or args.elbo_terms < 0:
-        p.error("need 0 < gamma <= 1, 0 < tau <= 1, kl-weight >= 0 and elbo-terms >= 0")
+    if args.eval_only:
+        p.set_defaults(**dict.fromkeys(vars(args), None))  # a second parse tells which flags were given
+        given = [key for key, value in vars(p.parse_args(argv)).items() if value is not None]
+        ignored = ["--" + key.replace("_", "-") for key in given if key not in EVAL_ONLY_FLAGS]
+        if ignored:
+            p.error(f"--eval-only uses the checkpoint's settings; {', '.join(ignored)} would be ignored "
+                    "(it takes only --final-runs, --device and --threads)")
+    else:
+        check_args(p, args)
     if args.device == "auto":
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda requested but CUDA is not available")
     return p, args
+
+
+def check_args(p, args):
+    """Resolve the per-env defaults and reject settings that would fail later, before any run folder exists."""
+    if args.final_runs is None:
+        args.final_runs = 4
+    for key, value in ENV_DEFAULTS[args.env].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    env = make_env(args.env)
+    num_train_tasks, horizon = len(env.train_tasks), env.max_episode_steps
+    if max(args.meta_batch, args.tasks_per_iter) > num_train_tasks:
+        p.error(f"--meta-batch {args.meta_batch} and --tasks-per-iter {args.tasks_per_iter} must be <= "
+                f"the {num_train_tasks} train tasks of {args.env}")
+    one_round = max(args.initial_rollouts, args.rollouts_per_task) * args.episodes_per_task * horizon
+    if args.buffer_capacity < one_round:
+        p.error(f"--buffer-capacity {args.buffer_capacity} is below one collection round of a task "
+                f"({one_round} transitions): the round would evict its own data")
+    if not 0 < args.gamma <= 1 or not 0 < args.tau <= 1 or not 0 <= args.kl_weight < math.inf:
+        p.error("need 0 < gamma <= 1, 0 < tau <= 1 and kl-weight >= 0")
 
 
 # ----------------------------------------------------------------------------- networks
@@ -331,78 +384,83 @@ def rollout(agent, envs, num_episodes, device, deterministic=False, random_actio
             record = {"obs": obs, "action": action, "reward": reward, "next_obs": next_obs,
                       "done": [r[2] for r in results],  # terminated: always False in our tasks
                       "belief": belief.cpu().numpy(), "next_belief": next_belief.cpu().numpy(),
-                      "success": [i["success"] for i in infos], "position": [i["position"] for i in infos],
-                      "speed_error": [abs(i.get("x_velocity", 0.0) - env.task[0]) for i, env in zip(infos, envs)]}
+                      "position": [i["position"] for i in infos]}
+            record.update({key: [i[key] for i in infos] for key in envs[0].step_metric_keys})
             for key, value in record.items():
                 steps.setdefault(key, []).append(value)
             obs, belief = next_obs, next_belief
     return {key: np.asarray(value, np.float32).swapaxes(0, 1) for key, value in steps.items()}
 
 
-def collect(agent, envs, tasks, buffer, args, random_actions=False):
-    """One BAMDP rollout per task (one env each), stored as one trajectory."""
+def collect(agent, envs, tasks, buffer, args, num_rollouts, random_actions=False):
+    """`num_rollouts` BAMDP rollouts per task (one env each), each stored as one trajectory."""
     for env, task in zip(envs, tasks):
         env.set_task(env.train_tasks[task])
-        buffer.start_collection(task)  # short memory forgets the task's older rollouts here
-    data = rollout(agent, envs[:len(tasks)], args.episodes_per_task, args.device, random_actions=random_actions)
-    for i, task in enumerate(tasks):
-        keys = ("obs", "action", "reward", "next_obs", "done", "belief", "next_belief")
-        buffer.add_trajectory(task, {k: data[k][i] for k in keys})
-    return len(tasks) * args.episodes_per_task * envs[0].max_episode_steps
+        buffer.start_collection(task)  # the memory acts here: short memory forgets the task's older rollouts
+    keys = ("obs", "action", "reward", "next_obs", "done", "belief", "next_belief")
+    for _ in range(num_rollouts):
+        data = rollout(agent, envs[:len(tasks)], args.episodes_per_task, args.device, random_actions=random_actions)
+        for i, task in enumerate(tasks):
+            buffer.add_trajectory(task, {k: data[k][i] for k in keys})
+    return len(tasks) * num_rollouts * args.episodes_per_task * envs[0].max_episode_steps
 
 
 # ----------------------------------------------------------------------------- evaluation
-def adaptation_test(agent, envs, num_tasks, num_episodes, device, env_name):
+def adaptation_test(agent, test_envs, runs, num_episodes, device):
     """Meta-test (SPEC section 6): one rollout of `num_episodes` episodes from the prior belief, updated
-    every step and carried across all episodes. `envs` holds num_tasks x runs envs (task-major)."""
-    runs, horizon = len(envs) // num_tasks, envs[0].max_episode_steps
-    data = rollout(agent, envs, num_episodes, device, deterministic=True)
-    per_episode = lambda x: x.reshape(len(envs), num_episodes, horizon, *x.shape[2:])  # noqa: E731
-    if env_name == "cheetah":  # the cheetah's metric: mean |v - v*| over the episode's second half
-        success = per_episode(data["speed_error"])[:, :, horizon // 2:].mean(2)
-    else:
-        success = per_episode(data["success"]).max(2)
-    shape = (num_tasks, runs, num_episodes)
-    return {
-        "returns": per_episode(data["reward"]).sum(2).reshape(shape),
-        "success": success.reshape(shape),
-        "latents": data["next_belief"][:, -1, :agent.encoder.latent_dim].reshape(num_tasks, runs, -1),
-        "positions": per_episode(data["position"]).reshape(shape + (horizon, 2)),
-    }
+    every step and carried across all episodes. `test_envs` holds tasks x runs envs (task-major,
+    envs.make_test_envs). Actions are deterministic, so it draws no random numbers."""
+    horizon = test_envs[0].max_episode_steps
+    data = rollout(agent, test_envs, num_episodes, device, deterministic=True)
+    per_episode = {key: value.reshape(len(test_envs), num_episodes, horizon, *value.shape[2:])
+                   for key, value in data.items()}  # [envs, episodes, H, ...]
+    result = dict(test_envs[0].episode_metrics(per_episode), returns=per_episode["reward"].sum(2),
+                  positions=per_episode["position"])
+    shape = (len(test_envs) // runs, runs, num_episodes)  # [tasks, runs, episodes]
+    result = {key: value.reshape(shape + value.shape[2:]) for key, value in result.items()}
+    result["latents"] = data["next_belief"][:, -1, :agent.encoder.latent_dim].reshape(shape[0], runs, -1)
+    return result
 
 
-def make_test_envs(args, runs, seed):
-    """One env per (test task, run), each seeded so that an evaluation is reproducible."""
-    envs = []
-    for task_index in range(20):
-        for run in range(runs):
-            env = make_env(args.env, seed=seed + 1000 * task_index + run)
-            env.set_task(env.test_tasks[task_index])
-            envs.append(env)
-    return envs
+def evaluate(agent, args, purpose, runs):
+    """The adaptation test on fresh test envs with their own seeds (never the training RNG)."""
+    test_envs = make_test_envs(args.env, args.seed, purpose, runs)
+    result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device)
+    result["tasks"] = test_envs[0].test_tasks
+    return result
 
 
-def final_test(agent, args, run_dir, name="adaptation.npz"):
-    torch.manual_seed(args.seed + 999)
-    envs = make_test_envs(args, args.final_runs, seed=10_000 + args.seed)
-    result = adaptation_test(agent, envs, len(envs[0].test_tasks), args.eval_episodes, args.device, args.env)
-    result["tasks"] = envs[0].test_tasks
-    np.savez(run_dir / name, **result)
-    print("final adaptation, return per episode:", " ".join(f"{r:.2f}" for r in result["returns"].mean((0, 1))))
-    print("final adaptation, success per episode:", " ".join(f"{s:.3f}" for s in result["success"].mean((0, 1))))
+def final_test(agent, args, path):
+    """The final adaptation test (SPEC section 6), saved compressed to `path`."""
+    result = evaluate(agent, args, "test", args.final_runs)
+    np.savez_compressed(path, **result)
+    for key in ("returns", "success", "speed_error"):
+        if key in result:
+            print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
+    print(f"wrote {path}")
     return result
 
 
 # ----------------------------------------------------------------------------- run folder
-def make_run_dir(args):
+def make_run_dir(parser, args, algo):
+    """A new folder <out>/<env>__<algo>__<memory>__s<seed>__<unix time>; never an existing one."""
+    out = Path(args.out)
+    if out.is_symlink() and not out.exists():
+        parser.error(f"--out {out} is a dangling symlink")
+    if out.exists() and not out.is_dir():
+        parser.error(f"--out {out} exists and is not a directory")
     stamp = int(time.time())
-    while True:
-        run_dir = Path(args.out) / f"{args.env}__varibad__{args.memory}__s{args.seed}__{stamp}"
-        try:
-            run_dir.mkdir(parents=True)  # never reuse a folder: another run's results stay intact
-            return run_dir
-        except FileExistsError:
-            stamp += 1
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        while True:
+            run_dir = out / f"{args.env}__{algo}__{args.memory}__s{args.seed}__{stamp}"
+            try:
+                run_dir.mkdir()  # never reuse a folder: another run's results stay intact
+                return run_dir
+            except FileExistsError:
+                stamp += 1
+    except OSError as error:
+        parser.error(f"--out {out} is not writable ({error.strerror or error})")
 
 
 def library_versions():
@@ -410,13 +468,21 @@ def library_versions():
             "mujoco": mujoco.__version__, "python": sys.version.split()[0]}
 
 
-def eval_only(parser, args):
+def eval_only(parser, args, algo):
+    """--eval-only PATH: rebuild the agent from a checkpoint and re-run the final test next to it."""
     path = Path(args.eval_only)
     if not path.is_file():
         parser.error(f"--eval-only: checkpoint file {path} does not exist")
-    checkpoint = torch.load(path, map_location=args.device, weights_only=False)
-    if not isinstance(checkpoint, dict) or checkpoint.get("algo") != "varibad":
-        parser.error(f"--eval-only: {path} is not a varibad.py checkpoint (algo={checkpoint.get('algo')!r})")
+    try:  # weights_only: tensors and plain data only, so opening a file cannot run code
+        checkpoint = torch.load(path, map_location=args.device, weights_only=True)
+    except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
+        parser.error(f"--eval-only: {path} is not a readable checkpoint ({type(error).__name__})")
+    if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == algo
+            and isinstance(checkpoint.get("config"), dict) and isinstance(checkpoint.get("model"), dict)):
+        parser.error(f"--eval-only: {path} is not a {algo}.py checkpoint (a dict with algo, config and model)")
+    missing = sorted(set(vars(args)) - set(checkpoint["config"]))
+    if missing:
+        parser.error(f"--eval-only: the config in {path} lacks {', '.join(missing)}")
     saved = argparse.Namespace(**checkpoint["config"])
     saved.device, saved.final_runs = args.device, args.final_runs or saved.final_runs
     env = make_env(saved.env)
@@ -425,7 +491,11 @@ def eval_only(parser, args):
         agent.load_state_dict(checkpoint["model"])
     except RuntimeError as error:
         parser.error(f"--eval-only: {path} does not match the network built from its config: {error}")
-    return final_test(agent, saved, path.parent, name=f"adaptation_eval_{time.time_ns()}.npz")
+    return final_test(agent, saved, path.parent / f"adaptation_eval_{time.time_ns()}.npz")
+
+
+def mean_losses(losses):
+    return {key: float(np.mean([loss[key] for loss in losses])) for key in losses[0]}
 
 
 # ----------------------------------------------------------------------------- training loop
@@ -433,14 +503,16 @@ def main(argv=None):
     parser, args = parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.eval_only:
-        return eval_only(parser, args)
-    torch.manual_seed(args.seed)
-    rng = np.random.default_rng(args.seed)
-    run_dir = make_run_dir(args)
-    config = dict(vars(args), algo="varibad", versions=library_versions())
+        return eval_only(parser, args, "varibad")
+    run_dir = make_run_dir(parser, args, "varibad")
+    command_line = sys.argv[1:] if argv is None else list(argv)  # analyze.py plan matches runs by their flags
+    config = dict(vars(args), algo="varibad", versions=library_versions(), command_line=command_line)
     (run_dir / "config.json").write_text(json.dumps(config, indent=2))
+    print("config:", " ".join(f"{key}={value}" for key, value in vars(args).items()), flush=True)
+    torch.manual_seed(args.seed)  # the training RNGs; evaluation draws none (see adaptation_test)
+    rng = np.random.default_rng(args.seed)
 
-    envs = [make_env(args.env, seed=args.seed + i) for i in range(args.tasks_per_iter)]
+    envs = [make_env(args.env, seed=derive_seed(args.seed, "train", run=i)) for i in range(args.tasks_per_iter)]
     train_tasks = envs[0].train_tasks
     obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
     agent = Agent(obs_dim, act_dim, args).to(args.device)
@@ -451,17 +523,11 @@ def main(argv=None):
         "vae": torch.optim.Adam(list(agent.encoder.parameters()) + list(agent.decoder.parameters()), lr=args.vae_lr),
     }
     buffer = MultiTaskBuffer(len(train_tasks), memory=args.memory, capacity=args.buffer_capacity)
-    eval_envs = make_test_envs(args, args.eval_runs, seed=20_000 + args.seed)
     target_entropy = -float(act_dim)
+    eval_metrics = {"return": "returns", **{key: key for key in envs[0].episode_metric_keys}}  # column: result key
+    eval_columns = [f"eval_{name}_ep{e + 1}" for name in eval_metrics for e in range(args.eval_episodes)]
 
-    columns = ["iteration", "env_steps", "updates", "vae_updates", "wall_time_s", "q_loss", "actor_loss", "alpha",
-               "elbo_loss", "reward_mse", "vae_kl", "vae_window_max"]
-    columns += [f"eval_return_ep{e + 1}" for e in range(args.eval_episodes)]
-    columns += [f"eval_success_ep{e + 1}" for e in range(args.eval_episodes)]
-    progress_file = open(run_dir / "progress.csv", "w", newline="")
-    progress = csv.DictWriter(progress_file, fieldnames=columns)
-    progress.writeheader()
-
+    progress_file, progress = open(run_dir / "progress.csv", "w", newline=""), None
     start, env_steps, updates, vae_updates, last_eval = time.time(), 0, 0, 0, "-"
     for iteration in range(args.iterations):
         # Data collection (BOReL): at iteration 0 a random-action rollout for every train task, so every
@@ -469,31 +535,32 @@ def main(argv=None):
         if iteration == 0:
             for first in range(0, len(train_tasks), len(envs)):
                 tasks = list(range(first, min(first + len(envs), len(train_tasks))))
-                env_steps += collect(agent, envs, tasks, buffer, args, random_actions=True)
+                env_steps += collect(agent, envs, tasks, buffer, args, args.initial_rollouts, random_actions=True)
         tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
-        env_steps += collect(agent, envs, tasks, buffer, args)
+        env_steps += collect(agent, envs, tasks, buffer, args, args.rollouts_per_task)
 
-        losses = [sac_update(agent, optimizers, buffer, args, rng, target_entropy)
-                  for _ in range(args.rl_updates_per_iter)]
-        losses += [vae_update(agent, optimizers["vae"], buffer, args, rng) for _ in range(args.vae_updates_per_iter)]
+        losses = mean_losses([sac_update(agent, optimizers, buffer, args, rng, target_entropy)
+                              for _ in range(args.rl_updates_per_iter)])
+        losses.update(mean_losses([vae_update(agent, optimizers["vae"], buffer, args, rng)
+                                   for _ in range(args.vae_updates_per_iter)]))
         if not args.stale_beliefs:
             refresh_beliefs(agent, buffer, args.device)
         updates += args.rl_updates_per_iter
         vae_updates += args.vae_updates_per_iter
-        row = {key: float(np.mean([loss[key] for loss in losses if key in loss])) for key in
-               ("q_loss", "actor_loss", "alpha", "elbo_loss", "reward_mse", "vae_kl")}
-        row.update(iteration=iteration, env_steps=env_steps, updates=updates, vae_updates=vae_updates,
-                   wall_time_s=round(time.time() - start, 2),
-                   vae_window_max=max(buffer.num_inference_transitions(t) for t in range(len(train_tasks))))
+        row = dict(iteration=iteration, env_steps=env_steps, updates=updates, vae_updates=vae_updates,
+                   wall_time_s=round(time.time() - start, 2), **losses,
+                   inference_window_max=max(buffer.num_inference_transitions(t) for t in range(len(train_tasks))))
         if (iteration + 1) % args.eval_every == 0 or iteration == args.iterations - 1:
-            result = adaptation_test(agent, eval_envs, 20, args.eval_episodes, args.device, args.env)
-            for e in range(args.eval_episodes):
-                row[f"eval_return_ep{e + 1}"] = float(result["returns"][..., e].mean())
-                row[f"eval_success_ep{e + 1}"] = float(result["success"][..., e].mean())
+            result = evaluate(agent, args, "eval", args.eval_runs)
+            row.update({f"eval_{name}_ep{e + 1}": float(result[key][..., e].mean())
+                        for name, key in eval_metrics.items() for e in range(args.eval_episodes)})
             last_eval = " ".join(f"{r:.1f}" for r in result["returns"].mean((0, 1)))
+        if progress is None:  # the columns are the first row's keys, so a new loss is one line in an update
+            progress = csv.DictWriter(progress_file, fieldnames=list(row) + [c for c in eval_columns if c not in row])
+            progress.writeheader()
         progress.writerow(row)
         progress_file.flush()
-        bad = [key for key in ("q_loss", "actor_loss", "elbo_loss") if not math.isfinite(row[key])]
+        bad = [key for key, value in losses.items() if not math.isfinite(value)]
         if bad:
             progress_file.close()
             sys.exit(f"error: non-finite {bad[0]} at iteration {iteration}; stopping (run folder {run_dir} kept)")
@@ -504,7 +571,7 @@ def main(argv=None):
     progress_file.close()
 
     torch.save({"algo": "varibad", "config": vars(args), "model": agent.state_dict()}, run_dir / "model.pt")
-    final_test(agent, args, run_dir)
+    final_test(agent, args, run_dir / "adaptation.npz")
     print(f"run folder: {run_dir}")
     return run_dir
 

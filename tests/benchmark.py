@@ -299,7 +299,7 @@ def bench_pearl(args):
             optimizers = {
                 "critic": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters())),
                 "actor": torch.optim.Adam(agent.actor.parameters()), "alpha": torch.optim.Adam([agent.log_alpha])}
-            pearl_rate = rate(lambda: pearl.update(agent, optimizers, buffer, cfg, rng, -float(act_dim)), args.seconds)
+            pearl_rate = rate(lambda: pearl.sac_update(agent, optimizers, buffer, cfg, rng, -float(act_dim)), args.seconds)
             batch = cfg.meta_batch * cfg.batch_size
             sac_rate = rate(bare_sac_step(obs_dim + cfg.latent_dim, act_dim, cfg.hidden, batch, threads), args.seconds)
             ratio = pearl_rate / sac_rate
@@ -324,7 +324,7 @@ def bench_varibad(args):
             rng = np.random.default_rng(0)
             tasks = list(range(len(env_pool[0].train_tasks)))
             for first in range(0, len(tasks), len(env_pool)):
-                varibad.collect(agent, env_pool, tasks[first:first + len(env_pool)], buffer, cfg, random_actions=True)
+                varibad.collect(agent, env_pool, tasks[first:first + len(env_pool)], buffer, cfg, 1, random_actions=True)
             optimizers = {"critic": torch.optim.Adam(agent.critic.parameters()),
                           "actor": torch.optim.Adam(agent.actor.parameters()),
                           "alpha": torch.optim.Adam([agent.log_alpha]),

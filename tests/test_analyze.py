@@ -14,11 +14,17 @@ import analyze  # noqa: E402
 TASKS, RUNS, EPISODES = 8, 5, 5  # 40 latents per run for the t-SNE
 
 
-def make_run(root, env, algo, memory, seed, success, returns, eval_rows=3, progress=True, adaptation=True):
-    """A run folder whose final test has success[..., k] == success and returns[..., k] == returns[k]."""
-    folder = root / f"{env}__{algo}__{memory}__s{seed}__{1700000000 + seed}"
+def make_run(root, env, algo, memory, seed, success, returns, eval_rows=3, progress=True, adaptation=True,
+             **config):
+    """A run folder whose final test has success[..., k] == success and returns[..., k] == returns[k]
+    (the cheetah's speed_error == 1 - success); `config` adds config.json fields."""
+    stamp = 1700000000 + seed
+    while (root / f"{env}__{algo}__{memory}__s{seed}__{stamp}").exists():
+        stamp += 1000
+    folder = root / f"{env}__{algo}__{memory}__s{seed}__{stamp}"
     folder.mkdir(parents=True)
-    (folder / "config.json").write_text(json.dumps({"env": env, "algo": algo, "memory": memory, "seed": seed}))
+    config = dict(env=env, algo=algo, memory=memory, seed=seed, threads=1 + seed % 2, out=str(root), **config)
+    (folder / "config.json").write_text(json.dumps(config))
     rng = np.random.default_rng(seed)
     horizon = 200 if env == "cheetah" else 60
     if env == "cheetah":
@@ -45,8 +51,9 @@ def make_run(root, env, algo, memory, seed, success, returns, eval_rows=3, progr
                 positions[i, :, e] = start + t * (end - start)
     if adaptation:
         planted = np.broadcast_to(np.asarray(returns, float), (TASKS, RUNS, EPISODES))
-        np.savez(folder / "adaptation.npz", returns=planted, success=np.full((TASKS, RUNS, EPISODES), success),
-                 latents=latents, tasks=tasks, positions=positions)
+        extra = {"speed_error": np.full((TASKS, RUNS, EPISODES), 1 - success)} if env == "cheetah" else {}
+        np.savez_compressed(folder / "adaptation.npz", returns=planted, success=np.full((TASKS, RUNS, EPISODES), success),
+                            latents=latents, tasks=tasks, positions=positions, **extra)
     lines = []
     if progress:
         columns = ["iteration", "env_steps", "updates", "wall_time_s", "q_loss"]
@@ -92,25 +99,65 @@ def test_every_output_is_written(output, name):
     assert 0 < size < 300_000
 
 
+def summary_rows(text):
+    return {tuple(cell.strip() for cell in line.strip("|").split("|")[:4]): line
+            for line in text.splitlines() if line.startswith("| ") and "---" not in line}
+
+
 def test_summary_holds_the_planted_numbers(output):
     text = (output / "summary.md").read_text(encoding="utf-8")
-    rows = {tuple(cell.strip() for cell in line.strip("|").split("|")[:3]): line
-            for line in text.splitlines() if line.startswith("| ") and "---" not in line}
-    pearl = rows[("point", "pearl", "long")]
-    assert "| 2 |" in pearl  # two seeds
+    rows = summary_rows(text)
+    pearl = rows[("point", "pearl", "long", "default")]
+    assert "| 0, 1 |" in pearl  # two seeds (their threads and out differ: bookkeeping, not a setting)
     assert pearl.count("0.30 ± 0.10") == 5  # success 0.2 and 0.4 in every episode
     for k in range(5):  # returns k+1 and k+3: mean k+2, std 1
         assert f"{k + 2:.2f} ± 1.00" in pearl
-    varibad = rows[("point", "varibad", "short")]
+    varibad = rows[("point", "varibad", "short", "default")]
     assert varibad.count("0.50 ± 0.00") == 5 and "50.00 ± 0.00" in varibad
-    cheetah = rows[("cheetah", "pearl", "long")]
-    assert cheetah.count("0.75 ± 0.00") == 5 and "-100.00 ± 0.00" in cheetah
-    assert r"\|v-v*\| ep 1" in text and "success ep 5" in text and "return ep 5" in text
+    cheetah = rows[("cheetah", "pearl", "long", "default")]
+    assert cheetah.count("0.75 ± 0.00") == 5 and cheetah.count("0.25 ± 0.00") == 5 and "-100.00 ± 0.00" in cheetah
+    assert "speed error ep 1" in text and "success ep 5" in text and "return ep 5" in text
     assert text.index("| cheetah |") < text.index("| point | pearl") < text.index("| point | varibad")
     # A valid markdown table: every row of a section has as many cells as its header.
-    for line in text.splitlines():
-        if line.startswith("|"):
-            assert len(line.replace(r"\|", "").strip("|").split("|")) == 4 + 2 * 5
+    for section in text.split("## ")[1:]:
+        widths = {len(line.strip("|").split("|")) for line in section.splitlines() if line.startswith("|")}
+        assert widths == {5 + (3 if section.startswith("cheetah") else 2) * 5}, section
+
+
+def test_ablations_are_grouped_apart_and_named(tmp_path):
+    """Runs that differ in a config value (not the seed, not bookkeeping) are separate groups, named by it."""
+    runs = tmp_path / "runs"
+    for seed in (0, 1):
+        make_run(runs, "point", "varibad", "long", seed, 0.8, [1] * 5, stale_beliefs=False, kl_weight=0.01)
+        make_run(runs, "point", "varibad", "long", seed, 0.2, [1] * 5, stale_beliefs=True, kl_weight=0.01)
+    make_run(runs, "point", "pearl", "long", 0, 0.5, [1] * 5, kl_lambda=0.1)  # pearl's own family: no setting
+    out = tmp_path / "figures"
+    assert analyze.main([str(runs), "--out", str(out)]) == 0
+    rows = summary_rows((out / "summary.md").read_text(encoding="utf-8"))
+    assert rows[("point", "varibad", "long", "stale_beliefs=False")].count("0.80 ± 0.00") == 5
+    assert rows[("point", "varibad", "long", "stale_beliefs=True")].count("0.20 ± 0.00") == 5
+    assert ("point", "pearl", "long", "default") in rows
+    assert (out / "behaviour_point_varibad_long_stale_beliefs=True.png").stat().st_size > 0
+
+
+def test_regeneration_is_byte_for_byte(tmp_path):
+    """The committed figures/ are reproducible from results/: two runs of analyze give identical files."""
+    runs = build_runs(tmp_path / "runs")
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert analyze.main([str(runs), "--out", str(first)]) == 0
+    assert analyze.main([str(runs), "--out", str(second)]) == 0
+    names = sorted(path.name for path in first.iterdir())
+    assert names == sorted(path.name for path in second.iterdir()) and "summary.md" in names
+    for name in names:
+        assert (first / name).read_bytes() == (second / name).read_bytes(), name
+
+
+def test_seeds_option_selects_runs(tmp_path):
+    runs = build_runs(tmp_path / "runs")
+    out = tmp_path / "figures"
+    assert analyze.main([str(runs), "--out", str(out), "--seeds", "1"]) == 0
+    rows = summary_rows((out / "summary.md").read_text(encoding="utf-8"))
+    assert list(rows) == [("env", "algo", "memory", "setting"), ("point", "pearl", "long", "default")]
 
 
 def test_half_written_runs_are_skipped_with_a_message(tmp_path, capsys):
@@ -122,6 +169,12 @@ def test_half_written_runs_are_skipped_with_a_message(tmp_path, capsys):
     (bad_config / "config.json").write_text('{"env": "point", "alg')
     bad_npz = make_run(runs, "point", "pearl", "short", 4, 1.0, [5] * 5)
     (bad_npz / "adaptation.npz").write_bytes(b"PK\x03\x04 truncated")
+    garbage = make_run(runs, "point", "pearl", "short", 6, 1.0, [5] * 5)
+    (garbage / "adaptation.npz").write_bytes(b"SECRET-BYTES " * 500)
+    corrupt_member = make_run(runs, "point", "pearl", "short", 7, 1.0, [5] * 5)
+    data = bytearray((corrupt_member / "adaptation.npz").read_bytes())
+    data[200:400] = bytes(200)  # inside the compressed arrays
+    (corrupt_member / "adaptation.npz").write_bytes(bytes(data))
     no_latents = make_run(runs, "point", "pearl", "short", 5, 1.0, [5] * 5)
     with np.load(no_latents / "adaptation.npz") as data:
         arrays = {key: data[key] for key in data.files if key != "latents"}
@@ -135,12 +188,16 @@ def test_half_written_runs_are_skipped_with_a_message(tmp_path, capsys):
     assert f"skipping {empty}: progress.csv is empty" in err
     assert f"skipping {bad_config}: config.json unreadable" in err
     assert f"skipping {bad_npz}: adaptation.npz unreadable" in err
+    for folder in (bad_npz, garbage, corrupt_member):
+        (line,) = [line for line in err.splitlines() if line.startswith(f"skipping {folder}:")]
+        assert "adaptation.npz unreadable" in line and len(line) - len(str(folder)) <= 200, line
+    assert "SECRET" not in err
     assert f"skipping {no_latents}: adaptation.npz lacks the array(s) latents" in err
     assert "found 1 runs in 1 groups" in err
     for name in ["training_curves.png", "adaptation.png", "tsne_point_pearl.png", "behaviour_point_pearl_short.png"]:
         assert (out / name).stat().st_size > 0
         assert f"wrote {out / name}" in err
-    assert "| point | pearl | short | 1 | 1.00 ± 0.00 |" in (out / "summary.md").read_text(encoding="utf-8")
+    assert "| point | pearl | short | default | 0 | 1.00 ± 0.00 |" in (out / "summary.md").read_text(encoding="utf-8")
 
 
 def test_missing_runs_dir_exits_2(tmp_path, capsys):
@@ -169,3 +226,38 @@ def test_command_line_exit_code(tmp_path):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert "error: no run folders" in result.stderr and "usage:" in result.stderr
+
+
+@pytest.mark.parametrize("kind", ["file", "dangling", "below_a_file"])
+def test_bad_out_is_rejected_before_any_run_is_loaded(tmp_path, capsys, monkeypatch, kind):
+    runs = build_runs(tmp_path / "runs")
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    out = {"file": tmp_path / "a_file", "dangling": tmp_path / "dangling", "below_a_file": tmp_path / "a_file" / "f"}[kind]
+    monkeypatch.setattr(analyze, "load_run", lambda folder: pytest.fail("a run was loaded"))
+    with pytest.raises(SystemExit) as exit_info:
+        analyze.main([str(runs), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "--out" in err and "Traceback" not in err
+
+
+def test_plan_prints_the_missing_cells_and_nothing_once_they_are_done(tmp_path, capsys):
+    results = tmp_path / "results"
+    make_run(results, "point", "pearl", "long", 0, 0.5, [1] * 5, command_line=["--env", "point", "--seed", "0"])
+    make_run(results, "point", "pearl", "short", 0, 0.5, [1] * 5, command_line=["--stale-beliefs"])  # another arm
+    argv = ["plan", "--env", "point", "--algo", "pearl", "varibad", "--memory", "long", "short", "--seeds", "0-1",
+            "--results", str(results)]
+    assert analyze.main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 7 and lines[0] == f"python pearl.py --env point --memory short --seed 0 --threads 1 --out {results}"
+    assert not any("pearl.py --env point --memory long --seed 0 " in line for line in lines)  # that cell is done
+    assert analyze.main(argv + ["--", "--stale-beliefs"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 7 and all(line.endswith(" --stale-beliefs") for line in lines)
+    assert "pearl.py --env point --memory long --seed 0" in lines[0]
+
+
+def test_plan_rejects_bad_seeds(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        analyze.main(["plan", "--env", "point", "--algo", "pearl", "--memory", "long", "--seeds", "4-1"])
+    assert exit_info.value.code == 2 and "seeds must look like" in capsys.readouterr().err

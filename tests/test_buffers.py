@@ -13,7 +13,7 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from buffers import MultiTaskBuffer  # noqa: E402
+from buffers import MEMORY_MODES, MultiTaskBuffer  # noqa: E402
 
 
 class Feeder:
@@ -424,3 +424,67 @@ def test_relabel_rewrites_every_fully_stored_trajectory():
     buf.relabel(0, lambda trajs: {})  # no-op function is fine; an empty task is skipped
     MultiTaskBuffer(1).relabel(0, negate_reward)
     assert len(seen) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# short-all: the paper's literal wording (the RL batch forgets too), and input checks
+# ---------------------------------------------------------------------------------------------
+
+
+def test_memory_modes_listed():
+    assert MEMORY_MODES == ("long", "short", "short-all")
+
+
+def test_short_all_rl_batch_and_window_see_only_the_latest_round():
+    """short-all: after start_collection, both the RL batch (including RL-only data) and the inference
+    window hold only the new round; short keeps every round in the RL batch."""
+    buffers = {mode: MultiTaskBuffer(1, memory=mode) for mode in ("short", "short-all")}
+    for buf in buffers.values():
+        feeder = fill_rounds(buf, rounds=3)
+        feeder.add(0, T=10, round_id=3, for_inference=False)  # RL-only data of the latest round
+    short_all, short = buffers["short-all"], buffers["short"]
+    rl = short_all.sample_transitions(0, 2000, rng())
+    assert set(rl["round"]) == {3} and set(rl["kind"]) == {0, 1}
+    assert_rows_consistent(rl)
+    assert set(short.sample_transitions(0, 2000, rng())["round"]) == {1, 2, 3}
+    assert set(short_all.sample_context(0, 500, rng())["round"]) == {3}
+    assert set(short_all.sample_context(0, 500, rng())["kind"]) == {1}
+    assert short_all.num_inference_transitions(0) == 30 and short_all.num_transitions(0) == 100
+
+    short_all.start_collection(0)  # a new round: nothing to sample until its data arrives
+    with pytest.raises(ValueError, match="short-all-memory RL window"):
+        short_all.sample_transitions(0, 4, rng())
+    with pytest.raises(ValueError, match="short-all-memory inference window is empty"):
+        short_all.sample_context(0, 4, rng())
+    Feeder(short_all).add(0, T=10, round_id=4)
+    assert set(short_all.sample_transitions(0, 200, rng())["round"]) == {4}
+
+
+def test_short_all_rl_batch_is_uniform_over_the_round():
+    buf = MultiTaskBuffer(1, memory="short-all")
+    buf.start_collection(0)
+    feeder = Feeder(buf)
+    feeder.add(0, T=10)
+    feeder.add(0, T=30)
+    counts = np.bincount(buf.sample_transitions(0, 40_000, rng())["serial"], minlength=40)
+    assert counts.min() > 800 and counts.max() < 1200  # 1000 expected for each of the 40 transitions
+
+
+@pytest.mark.parametrize("key, bad", [("reward", np.nan), ("obs", np.inf), ("next_obs", -np.inf)])
+def test_non_finite_trajectory_is_rejected(key, bad):
+    buf = MultiTaskBuffer(1)
+    traj = make_traj(5)
+    traj[key] = traj[key].astype(np.float32)
+    traj[key][2] = bad
+    with pytest.raises(ValueError, match=f"trajectory array '{key}' holds NaN or infinite values"):
+        buf.add_trajectory(0, traj)
+    assert buf.num_transitions(0) == 0
+
+
+@pytest.mark.parametrize("task", [1.0, 0.5, "0", None, True])
+def test_non_integer_task_index_is_rejected(task):
+    buf = MultiTaskBuffer(2)
+    with pytest.raises(ValueError, match="task index must be an integer"):
+        buf.add_trajectory(task, make_traj(5))
+    with pytest.raises(ValueError, match="task index must be an integer"):
+        buf.start_collection(task)

@@ -466,3 +466,106 @@ def test_step_wrong_action_shape(any_env):
     for bad in (np.zeros(ACT_DIM[name] + 1), np.zeros((1, ACT_DIM[name])), np.zeros(())):
         with pytest.raises(ValueError, match=rf"action must have shape \({ACT_DIM[name]},\)"):
             env.step(bad)
+
+
+# ---------------------------------------------------------------------------------------------
+# Input checks, seeds, the test-env set and the episode metrics (SPEC section 6)
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_action_is_rejected(any_env, bad):
+    name, env = any_env
+    env.reset(seed=0)
+    action = np.zeros(ACT_DIM[name], np.float32)
+    action[-1] = bad
+    with pytest.raises(ValueError, match="action must be finite"):
+        env.step(action)
+
+
+def test_nan_task_is_rejected(any_env):
+    _, env = any_env
+    task = env.train_tasks[0].copy()
+    task[0] = np.nan
+    with pytest.raises(ValueError, match="task must be finite"):
+        env.set_task(task)
+
+
+@pytest.mark.parametrize("name", envs.ENV_NAMES)
+def test_step_before_reset_is_rejected(name):
+    env = envs.make_env(name)  # no seed: make_env does not reset it
+    with pytest.raises(ValueError, match=r"step\(\) called before reset\(\)"):
+        env.step(np.zeros(ACT_DIM[name], np.float32))
+    env.reset(seed=0)
+    env.step(np.zeros(ACT_DIM[name], np.float32))
+
+
+def test_derive_seed_gives_every_purpose_task_and_run_its_own_stream():
+    seeds = {(s, p, t, r): envs.derive_seed(s, p, t, r)
+             for s in range(4) for p in envs.SEED_PURPOSES for t in range(20) for r in range(4)}
+    assert len(set(seeds.values())) == len(seeds)  # no collisions, e.g. (s, run r + 1) vs (s + 1, run r)
+    assert envs.derive_seed(3, "test", 5, 2) == seeds[(3, "test", 5, 2)]  # a pure function
+    with pytest.raises(ValueError, match="unknown seed purpose"):
+        envs.derive_seed(0, "final")
+
+
+def test_neighbouring_run_seeds_get_different_test_starts():
+    """The old scheme seed + 1000 task + run gave seed s, run r+1 the same env as seed s+1, run r."""
+    a = envs.make_test_envs("point", 0, "test", runs=4)
+    b = envs.make_test_envs("point", 1, "test", runs=4)
+    starts_a = [env.reset()[0] for env in a[:4]]
+    starts_b = [env.reset()[0] for env in b[:4]]
+    assert not any(np.array_equal(x, y) for x in starts_a for y in starts_b)
+
+
+def test_make_test_envs_is_task_major_and_reproducible():
+    test_envs = envs.make_test_envs("point", 7, "eval", runs=3)
+    assert len(test_envs) == 20 * 3
+    for i, env in enumerate(test_envs):
+        np.testing.assert_array_equal(env.task, env.test_tasks[i // 3])
+    again = envs.make_test_envs("point", 7, "eval", runs=3)
+    for env, twin in zip(test_envs, again):
+        np.testing.assert_array_equal(env.reset()[0], twin.reset()[0])
+    other = envs.make_test_envs("point", 7, "test", runs=3)  # another purpose: other start states
+    assert not np.array_equal(test_envs[0].reset()[0], other[0].reset()[0])
+
+
+def test_episode_metrics_point_and_ant_success_is_reaching_the_goal():
+    env = envs.make_env("point")
+    steps = {"success": np.array([[0, 0, 1, 0], [0, 0, 0, 0]], bool)}
+    np.testing.assert_array_equal(env.episode_metrics(steps)["success"], [1.0, 0.0])
+    assert env.episode_metric_keys == ("success",)
+
+
+def test_episode_metrics_cheetah_band_held_over_the_second_half():
+    env = envs.make_env("cheetah")
+    errors = np.array([[5.0, 5.0, 0.4, 0.6],     # second half mean 0.5: band held (edge inclusive)
+                       [0.0, 0.0, 0.5, 0.7],     # 0.6: not held, though it starts inside
+                       [9.0, 9.0, 0.1, 0.1]])
+    metrics = env.episode_metrics({"speed_error": errors, "success": errors <= 0.5})
+    np.testing.assert_allclose(metrics["speed_error"], [0.5, 0.6, 0.1])
+    np.testing.assert_array_equal(metrics["success"], [1.0, 0.0, 1.0])
+    assert env.episode_metric_keys == ("success", "speed_error")
+
+
+def test_cheetah_step_reports_its_speed_error(env_cache):
+    env = env_cache["cheetah"]
+    env.set_task(np.array([1.5]))
+    env.reset(seed=0)
+    info = env.step(np.zeros(6, np.float32))[4]
+    assert info["speed_error"] == pytest.approx(abs(info["x_velocity"] - 1.5))
+
+
+def test_cheetah_builds_without_the_deprecated_settotalmass_and_keeps_its_masses():
+    """MuJoCo 4 warns about gymnasium's settotalmass; our cheetah compiles without it, same total mass 14."""
+    code = ("import envs; env = envs.make_env('cheetah', seed=0); "
+            "print(round(float(env.model.body_mass.sum()), 9))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "settotalmass" not in result.stderr + result.stdout
+    assert result.stdout.strip() == "14.0"
+    raw = gym.make("HalfCheetah-v5").unwrapped
+    ours = envs.make_env("cheetah")
+    for field in ("body_mass", "body_inertia", "dof_invweight0", "body_invweight0"):
+        np.testing.assert_allclose(getattr(ours.model, field), getattr(raw.model, field), rtol=1e-12, atol=1e-12)
+    raw.close()

@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pearl  # noqa: E402
 from envs import ENV_NAMES  # noqa: E402
 
-TINY = ["--iterations", "2", "--updates-per-iter", "3", "--tasks-per-iter", "2", "--meta-batch", "2",
+TINY = ["--iterations", "2", "--rl-updates-per-iter", "3", "--tasks-per-iter", "2", "--meta-batch", "2",
         "--batch-size", "8", "--context-size", "8", "--hidden", "16", "--encoder-hidden", "16",
         "--eval-every", "1", "--final-runs", "2", "--initial-episodes", "1", "--threads", "1"]
 OBS_DIM = {"point": 2, "point-dense": 2, "cheetah": 17, "ant": 29}
@@ -80,6 +80,13 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert result["tasks"].shape == (tasks, 1 if env == "cheetah" else 2)
     assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
     assert all(np.isfinite(result[key]).all() for key in result.files)
+    assert set(np.unique(result["success"])) <= {0.0, 1.0}
+    if env == "cheetah":  # success = band held; the speed error is its own array and its own columns
+        assert result["speed_error"].shape == (tasks, runs, episodes) and (result["speed_error"] >= 0).all()
+        np.testing.assert_array_equal(result["success"], result["speed_error"] <= 0.5)
+        assert all(math.isfinite(float(row["eval_speed_error_ep5"])) for row in rows)
+    else:
+        assert "speed_error" not in result.files and "eval_speed_error_ep1" not in rows[0]
     checkpoint = torch.load(run_dir / "model.pt", weights_only=False)
     assert checkpoint["model"]["actor.net.0.weight"].shape[1] == OBS_DIM[env] + latent
 
@@ -113,6 +120,7 @@ def test_eval_only_rejects_missing_and_mismatched_checkpoints(tiny_runs, tmp_pat
 def test_same_seed_gives_identical_progress(tiny_runs, tmp_path):
     again = pearl.main(TINY + ["--env", "point", "--out", str(tmp_path)])
     first, second = read_progress(tiny_runs["point"]), read_progress(again)
+    assert len(first) == len(second) == 2  # zip over no rows would pass vacuously
     for row_a, row_b in zip(first, second):
         row_a.pop("wall_time_s"), row_b.pop("wall_time_s")
         assert row_a == row_b
@@ -126,15 +134,15 @@ def test_bad_arguments_exit_with_usage_error(capsys):
     assert "usage" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("memory", ["short", "long"])
+@pytest.mark.parametrize("memory", ["short", "short-all", "long"])
 def test_memory_mode_sets_the_inference_window(tmp_path, memory):
     """Short: the window never holds more than one collection round of a task (2 episodes x 60 steps).
     Long: it keeps older rounds too, so it grows past that as tasks are revisited."""
     argv = TINY + ["--env", "point", "--memory", memory, "--out", str(tmp_path), "--iterations", "4",
-                   "--tasks-per-iter", "40", "--updates-per-iter", "1", "--eval-every", "100", "--final-runs", "1"]
-    window = [int(row["context_window_max"]) for row in read_progress(pearl.main(argv))]
+                   "--tasks-per-iter", "40", "--rl-updates-per-iter", "1", "--eval-every", "100", "--final-runs", "1"]
+    window = [int(row["inference_window_max"]) for row in read_progress(pearl.main(argv))]
     one_round = 2 * 60  # one prior + one posterior episode are inference data; the RL-only one is not
-    if memory == "short":
+    if memory != "long":
         assert max(window) <= one_round
     else:
         assert window == sorted(window) and window[-1] > one_round + 60
@@ -152,13 +160,13 @@ def test_gru_encoder_is_order_sensitive_and_runs(tmp_path):
 
 
 def test_nan_loss_stops_the_run_and_keeps_the_folder(tmp_path, monkeypatch, capsys):
-    real_update = pearl.update
+    real_update = pearl.sac_update
 
     def update_with_nan(*args, **kwargs):
         losses = real_update(*args, **kwargs)
         return dict(losses, q_loss=float("nan"))
 
-    monkeypatch.setattr(pearl, "update", update_with_nan)
+    monkeypatch.setattr(pearl, "sac_update", update_with_nan)
     with pytest.raises(SystemExit) as exit_info:
         pearl.main(TINY + ["--env", "point", "--out", str(tmp_path)])
     assert "non-finite q_loss at iteration 0" in str(exit_info.value.code)

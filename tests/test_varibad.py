@@ -93,7 +93,7 @@ def test_refresh_beliefs_recomputes_stored_beliefs_with_the_current_encoder():
     envs = [make_env("point", seed=0), make_env("point", seed=1)]
     _, args = varibad.parse_args(["--env", "point"])
     for _ in range(2):
-        varibad.collect(agent, envs, [0, 1], buffer, args)
+        varibad.collect(agent, envs, [0, 1], buffer, args, 1)
     with torch.no_grad():
         for p in agent.encoder.parameters():
             p.add_(0.1 * torch.randn_like(p))
@@ -117,7 +117,7 @@ def test_elbo_is_finite_and_decreases_on_a_fixed_batch():
     buffer = MultiTaskBuffer(4, memory="long")
     envs = [make_env("point-dense", seed=i) for i in range(4)]
     _, args = varibad.parse_args(["--episodes-per-task", "1"])
-    varibad.collect(agent, envs, [0, 1, 2, 3], buffer, args, random_actions=True)
+    varibad.collect(agent, envs, [0, 1, 2, 3], buffer, args, 1, random_actions=True)
     rng = np.random.default_rng(0)
     batch = varibad.as_tensors({k: np.concatenate([buffer.sample_trajectories(t, 2, rng)[k] for t in range(4)])
                                 for k in ("obs", "action", "reward", "next_obs")}, "cpu")
@@ -161,6 +161,13 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert result["tasks"].shape == (tasks, 1 if env == "cheetah" else 2)
     assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
     assert all(np.isfinite(result[key]).all() for key in result.files)
+    assert set(np.unique(result["success"])) <= {0.0, 1.0}
+    if env == "cheetah":  # success = band held; the speed error is its own array and its own columns
+        assert result["speed_error"].shape == (tasks, runs, episodes) and (result["speed_error"] >= 0).all()
+        np.testing.assert_array_equal(result["success"], result["speed_error"] <= 0.5)
+        assert all(math.isfinite(float(row["eval_speed_error_ep5"])) for row in rows)
+    else:
+        assert "speed_error" not in result.files and "eval_speed_error_ep1" not in rows[0]
     checkpoint = torch.load(run_dir / "model.pt", weights_only=False)
     assert checkpoint["model"]["actor.net.0.weight"].shape[1] == OBS_DIM[env] + 2 * latent
 
@@ -194,6 +201,7 @@ def test_eval_only_rejects_missing_and_mismatched_checkpoints(tiny_runs, tmp_pat
 def test_same_seed_gives_identical_progress(tiny_runs, tmp_path):
     again = varibad.main(TINY + ["--env", "point", "--out", str(tmp_path)])
     first, second = read_progress(tiny_runs["point"]), read_progress(again)
+    assert len(first) == len(second) == 2  # zip over no rows would pass vacuously
     for row_a, row_b in zip(first, second):
         row_a.pop("wall_time_s"), row_b.pop("wall_time_s")
         assert row_a == row_b
@@ -207,15 +215,15 @@ def test_bad_arguments_exit_with_usage_error(capsys):
     assert "usage" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("memory", ["short", "long"])
+@pytest.mark.parametrize("memory", ["short", "short-all", "long"])
 def test_memory_mode_sets_the_vae_window(tmp_path, memory):
     """Short: the VAE window of a task is its latest rollout (2 episodes x 60 steps); long: all of them."""
     argv = TINY + ["--env", "point", "--memory", memory, "--out", str(tmp_path), "--iterations", "4",
                    "--tasks-per-iter", "40", "--rl-updates-per-iter", "1", "--vae-updates-per-iter", "1",
                    "--eval-every", "100", "--final-runs", "1"]
-    window = [int(row["vae_window_max"]) for row in read_progress(varibad.main(argv))]
+    window = [int(row["inference_window_max"]) for row in read_progress(varibad.main(argv))]
     one_rollout = 2 * 60
-    if memory == "short":
+    if memory != "long":
         assert max(window) == one_rollout
     else:
         assert window == sorted(window) and window[-1] > 2 * one_rollout

@@ -1,0 +1,182 @@
+"""Both algorithm files: evaluation never changes training, and bad input fails early and clearly.
+
+Every bad input must end with exit code 2 and a one-line argparse-style message, without a traceback
+and without leaving a run folder behind (the checks run before the run folder is created).
+"""
+
+import csv
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import pearl  # noqa: E402
+import varibad  # noqa: E402
+
+TINY = {
+    pearl: ["--rl-updates-per-iter", "3", "--tasks-per-iter", "2", "--meta-batch", "2", "--batch-size", "8",
+            "--context-size", "8", "--hidden", "16", "--encoder-hidden", "16", "--initial-episodes", "1"],
+    varibad: ["--rl-updates-per-iter", "3", "--vae-updates-per-iter", "2", "--tasks-per-iter", "4", "--meta-batch", "2",
+              "--batch-size", "8", "--vae-batch", "2", "--elbo-terms", "4", "--hidden", "16", "--encoder-hidden", "16"],
+}
+ALGOS = pytest.mark.parametrize("algo", [pearl, varibad], ids=["pearl", "varibad"])
+
+
+def read_progress(run_dir):
+    with open(run_dir / "progress.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def tiny_run(algo, out, *extra):
+    return algo.main(TINY[algo] + ["--env", "point", "--iterations", "3", "--final-runs", "1", "--threads", "1",
+                                   "--out", str(out), *extra])
+
+
+def expect_usage_error(algo, argv, capsys, *fragments):
+    with pytest.raises(SystemExit) as exit_info:
+        algo.main(argv)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2, err
+    assert "Traceback" not in err and "usage:" in err
+    error_lines = [line for line in err.splitlines() if "error:" in line]
+    assert len(error_lines) == 1 and len(error_lines[0]) < 400, err
+    for fragment in fragments:
+        assert fragment in error_lines[0], error_lines[0]
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    return {algo: tiny_run(algo, out, "--iterations", "1") / "model.pt" for algo in (pearl, varibad)}
+
+
+@ALGOS
+def test_eval_every_does_not_change_training(algo, tmp_path):
+    """Evaluation has its own envs and random numbers: the training columns and the final test are
+    identical whether the run evaluates every iteration or never before the end."""
+    often = tiny_run(algo, tmp_path / "often", "--eval-every", "1")
+    rarely = tiny_run(algo, tmp_path / "rarely", "--eval-every", "1000")
+    rows_often, rows_rarely = read_progress(often), read_progress(rarely)
+    assert len(rows_often) == len(rows_rarely) == 3
+    assert all(row["eval_return_ep1"] for row in rows_often) and not rows_rarely[0]["eval_return_ep1"]
+    training = [c for c in rows_often[0] if not c.startswith("eval_") and c != "wall_time_s"]
+    assert {"q_loss", "actor_loss", "inference_window_max"} <= set(training)
+    for row_often, row_rarely in zip(rows_often, rows_rarely):
+        assert {c: row_often[c] for c in training} == {c: row_rarely[c] for c in training}
+    assert rows_often[-1]["eval_return_ep1"] == rows_rarely[-1]["eval_return_ep1"]  # the last row evaluates in both
+    a, b = np.load(often / "adaptation.npz"), np.load(rarely / "adaptation.npz")
+    for key in a.files:
+        np.testing.assert_array_equal(a[key], b[key])
+
+
+@ALGOS
+@pytest.mark.parametrize("argv, fragments", [
+    (["--seed", "-1"], ["--seed", "must be an integer >= 0"]),
+    (["--buffer-capacity", "100"], ["--buffer-capacity 100 is below one collection round"]),
+    (["--meta-batch", "81"], ["--meta-batch 81", "80 train tasks"]),
+    (["--tasks-per-iter", "200"], ["--tasks-per-iter 200", "80 train tasks"]),
+    (["--env", "moon"], ["--env"]),
+    (["--memory", "medium"], ["--memory"]),
+    (["--gamma", "1.5"], ["gamma"]),
+], ids=["seed", "capacity", "meta-batch", "tasks-per-iter", "env", "memory", "gamma"])
+def test_bad_arguments_fail_before_any_run_folder(algo, argv, fragments, tmp_path, capsys):
+    out = tmp_path / "runs"
+    expect_usage_error(algo, argv + ["--out", str(out)], capsys, *fragments)
+    assert not out.exists()
+
+
+@ALGOS
+def test_bad_out_folders_are_rejected(algo, tmp_path, capsys):
+    regular = tmp_path / "a_file"
+    regular.write_text("not a folder")
+    expect_usage_error(algo, ["--out", str(regular)], capsys, "exists and is not a directory")
+    dangling = tmp_path / "dangling"
+    dangling.symlink_to(tmp_path / "nowhere")
+    expect_usage_error(algo, ["--out", str(dangling)], capsys, "dangling symlink")
+    expect_usage_error(algo, ["--out", str(regular / "below")], capsys, "is not writable")
+    if os.geteuid() == 0:  # root writes through permission bits; /proc refuses new folders even to root
+        unwritable = Path("/proc/meta-rl-runs")
+    else:
+        unwritable = tmp_path / "read_only"
+        unwritable.mkdir(mode=0o555)
+        unwritable = unwritable / "runs"
+    expect_usage_error(algo, ["--out", str(unwritable)], capsys, "is not writable")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["a_file", "dangling"] + (["read_only"] * (os.geteuid() != 0)))
+
+
+def test_dangling_out_symlink_exits_from_the_command_line(tmp_path):
+    """It used to loop forever; now a subprocess ends at once with exit code 2."""
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    result = subprocess.run([sys.executable, str(ROOT / "pearl.py"), "--out", str(tmp_path / "dangling")],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "dangling symlink" in result.stderr and "Traceback" not in result.stderr
+
+
+@ALGOS
+def test_eval_only_rejects_files_that_are_not_checkpoints(algo, checkpoints, tmp_path, capsys):
+    text = tmp_path / "notes.pt"
+    text.write_text("hello")
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(checkpoints[algo].read_bytes()[:200])
+    a_list = tmp_path / "list.pt"
+    torch.save([1, 2, 3], a_list)
+    code = tmp_path / "code.pt"  # a pickle that would run code if loaded without weights_only
+    code.write_bytes(pickle.dumps(print, protocol=2))
+    no_config = tmp_path / "no_config.pt"
+    torch.save({"algo": algo.__name__, "model": {}}, no_config)
+    for path, fragment in [(text, "not a readable checkpoint"), (truncated, "not a readable checkpoint"),
+                           (code, "not a readable checkpoint"), (a_list, f"not a {algo.__name__}.py checkpoint"),
+                           (no_config, f"not a {algo.__name__}.py checkpoint")]:
+        expect_usage_error(algo, ["--eval-only", str(path)], capsys, fragment)
+    partial = torch.load(checkpoints[algo], weights_only=True)
+    del partial["config"]["hidden"]
+    torch.save(partial, tmp_path / "partial.pt")
+    expect_usage_error(algo, ["--eval-only", str(tmp_path / "partial.pt")], capsys, "lacks hidden")
+
+
+@ALGOS
+def test_eval_only_names_the_training_flags_it_would_ignore(algo, checkpoints, capsys):
+    expect_usage_error(algo, ["--eval-only", str(checkpoints[algo]), "--env", "cheetah"], capsys, "--env")
+    expect_usage_error(algo, ["--eval-only", str(checkpoints[algo]), "--seed", "3", "--autotune"], capsys,
+                       "--seed", "--autotune")
+
+
+@ALGOS
+def test_eval_only_prints_the_file_it_wrote(algo, checkpoints, capsys):
+    result = algo.main(["--eval-only", str(checkpoints[algo]), "--final-runs", "1", "--threads", "1"])
+    written = [line.split(" ", 1)[1] for line in capsys.readouterr().out.splitlines() if line.startswith("wrote ")]
+    assert len(written) == 1 and Path(written[0]).parent == checkpoints[algo].parent
+    np.testing.assert_array_equal(np.load(written[0])["returns"], result["returns"])
+
+
+def test_posterior_episodes_without_prior_episodes_start_from_the_prior(tmp_path):
+    """Short memory, no prior episodes: the first posterior episode of a round has no context yet, so it
+    uses z ~ prior (oyster starts every collection from the prior) instead of crashing."""
+    run_dir = tiny_run(pearl, tmp_path, "--memory", "short", "--prior-episodes", "0", "--posterior-episodes", "2",
+                       "--rl-episodes", "0", "--iterations", "2")
+    assert len(read_progress(run_dir)) == 2
+
+
+@ALGOS
+def test_help_shows_defaults_and_the_per_env_table(algo, capsys):
+    with pytest.raises(SystemExit):
+        algo.main(["--help"])
+    text = capsys.readouterr().out
+    assert "(default: 0.005)" in text and "per-env defaults" in text and "cheetah" in text
+    assert "short-all" in text
+    parser, _ = algo.parse_args([])  # every flag has a help string
+    assert all(action.help for action in parser._actions), [a.dest for a in parser._actions if not a.help]
+
+
+@ALGOS
+def test_run_prints_its_resolved_config(algo, tmp_path, capsys):
+    tiny_run(algo, tmp_path, "--iterations", "1")
+    out = capsys.readouterr().out
+    assert out.startswith("config: env=point memory=") and " rl_updates_per_iter=3 " in out
