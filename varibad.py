@@ -476,7 +476,7 @@ def eval_only(parser, args, algo):
     try:  # weights_only: tensors and plain data only, so opening a file cannot run code
         checkpoint = torch.load(path, map_location=args.device, weights_only=True)
     except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
-        parser.error(f"--eval-only: {path} is not a readable checkpoint ({type(error).__name__})")
+        parser.error(f"--eval-only: {path} is not a readable checkpoint (torch.load failed: {type(error).__name__})")
     if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == algo
             and isinstance(checkpoint.get("config"), dict) and isinstance(checkpoint.get("model"), dict)):
         parser.error(f"--eval-only: {path} is not a {algo}.py checkpoint (a dict with algo, config and model)")
