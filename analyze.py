@@ -19,6 +19,7 @@ cell that has no finished run under --results yet, for xargs, GNU parallel or a 
 """
 import argparse
 import csv
+import hashlib
 import json
 import re
 import shlex
@@ -37,9 +38,9 @@ from sklearn.manifold import TSNE
 from threadpoolctl import threadpool_limits  # a scikit-learn dependency
 
 try:
-    from envs import GOAL_RADIUS  # the success disc around the goal (point robot and ant)
+    from envs import ENV_NAMES, GOAL_RADIUS  # the env names; the success disc around the goal (point, ant)
 except ImportError:  # envs needs gymnasium and mujoco; the figures do not
-    GOAL_RADIUS = 0.2
+    ENV_NAMES, GOAL_RADIUS = ("point", "point-dense", "cheetah", "ant"), 0.2
 
 CHEETAH_DT = 0.05  # HalfCheetah-v5: frame_skip 5 x timestep 0.01 s
 SPEED_BAND = 0.5  # the cheetah's sparse bonus band |v - v*| <= 0.5 (SPEC section 2)
@@ -122,13 +123,19 @@ def load_run(folder):
             adaptation = {key: data[key] for key in data.files}
     except Exception as error:  # noqa: BLE001  (not a zip, truncated, corrupt member, pickled objects, ...)
         return f"adaptation.npz unreadable ({type(error).__name__}: not a complete .npz file)"
+    if env == "cheetah" and "speed_error" not in adaptation:
+        return "adaptation.npz lacks the array(s) speed_error"
+    not_numeric = [key for key, array in adaptation.items() if array.dtype.kind not in "biuf"]
+    if not_numeric:
+        return f"adaptation.npz array {not_numeric[0]} is not numeric ({adaptation[not_numeric[0]].dtype.kind})"
     shape = adaptation["returns"].shape  # [tasks, runs, episodes]
-    ndims = {key: adaptation[key].ndim for key in ADAPTATION_KEYS}
-    if (ndims != {"returns": 3, "success": 3, "latents": 3, "tasks": 2, "positions": 5} or 0 in shape
-            or adaptation["success"].shape != shape or adaptation["latents"].shape[:2] != shape[:2]
-            or adaptation["tasks"].shape[0] != shape[0] or adaptation["positions"].shape[:3] != shape
-            or adaptation.get("speed_error", adaptation["success"]).shape != shape):
-        return "adaptation.npz arrays have inconsistent shapes " + str({k: v.shape for k, v in adaptation.items()})
+    expected = {"returns": 3, "success": 3, "latents": 2, "positions": 3, "tasks": 1, "speed_error": 3}
+    wrong = [key for key, lead in expected.items() if key in adaptation and (
+        adaptation[key].ndim != {"latents": 3, "positions": 5, "tasks": 2}.get(key, 3)
+        or adaptation[key].shape[:lead] != shape[:lead])]
+    if len(shape) != 3 or 0 in shape or wrong:
+        bad = (wrong or ["returns"])[0]
+        return f"adaptation.npz arrays have inconsistent shapes (returns {shape}, {bad} {adaptation[bad].shape})"
 
     try:
         with open(folder / "progress.csv", newline="") as file:
@@ -316,6 +323,14 @@ def draw_velocity(ax, paths, target, error, colours):
                  fontsize=8)
 
 
+def setting_slug(setting):
+    """A file-name part for a group's setting: the setting itself when short, else a stable hash of it."""
+    if not setting:
+        return ""
+    slug = re.sub(r"[^A-Za-z0-9.=-]+", "_", setting)
+    return "_" + (slug if len(slug) <= 60 else hashlib.sha1(setting.encode()).hexdigest()[:10])
+
+
 def plot_behaviour(groups, out, num_tasks=3):
     for key, runs in groups.items():
         env, algo, memory, setting = key
@@ -337,8 +352,7 @@ def plot_behaviour(groups, out, num_tasks=3):
         axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1))
         fig.suptitle(f"{env} / {group_label(key)} memory (seed {run['seed']}): test tasks, run 0, "
                      f"episodes 1-{episodes}", fontsize=10)
-        slug = re.sub(r"[^A-Za-z0-9.=-]+", "_", setting)
-        save(fig, out / f"behaviour_{env}_{algo}_{memory}{'_' + slug if slug else ''}.png")
+        save(fig, out / f"behaviour_{env}_{algo}_{memory}{setting_slug(setting)}.png")
 
 
 # ----------------------------------------------------------------------------- summary table
@@ -396,21 +410,30 @@ def flag_settings(tokens):
     return {key: value for key, value in settings.items() if key not in PLAN_FIXED_FLAGS}
 
 
-def same_settings(a, b):
-    def normal(value):
-        try:
-            return float(value)
-        except ValueError:
-            return value
-    return a.keys() == b.keys() and all(normal(a[key]) == normal(b[key]) for key in a)
+def same_value(text, value):
+    """Does a flag's text (as typed) equal a config value? Numbers compare as numbers, flags as True."""
+    try:
+        return float(text) == float(value)
+    except (TypeError, ValueError):
+        return text == str(value)
+
+
+def run_matches(run, wanted):
+    """A run counts for a plan cell when its config has the values of the flags after `--` and it was
+    started with no other flags (the plan's own flags aside); write flags out in full, e.g. --kl-weight."""
+    config = run["config"]
+    started_with = flag_settings(config.get("command_line", []))
+    return (set(started_with) <= set(wanted)
+            and all(key in config and same_value(text, config[key]) for key, text in wanted.items()))
 
 
 def plan(argv):
     parser = argparse.ArgumentParser(prog="analyze.py plan", description="Print one command per study cell "
                                      "(seed x env x algo x memory) that has no finished run under --results.")
-    parser.add_argument("--env", nargs="+", required=True, help="envs of the study, e.g. point cheetah")
+    parser.add_argument("--env", nargs="+", required=True, choices=ENV_NAMES, help="envs of the study")
     parser.add_argument("--algo", nargs="+", required=True, choices=("pearl", "varibad"), help="algorithms")
-    parser.add_argument("--memory", nargs="+", required=True, help="memory modes (buffers.MEMORY_MODES)")
+    parser.add_argument("--memory", nargs="+", required=True,
+                        help="memory modes: long short short-all, or a mode added to buffers.MEMORY_MODES")
     parser.add_argument("--seeds", type=parse_seeds, required=True, help="e.g. 0-4 or 0,2,5-7")
     parser.add_argument("--results", type=Path, default=Path("results"), help="the results store (default: results)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1: runs in parallel)")
@@ -425,7 +448,7 @@ def plan(argv):
     done = set()
     if args.results.is_dir():
         for run in load_runs(args.results)[0]:
-            if same_settings(flag_settings(run["config"].get("command_line", [])), wanted):
+            if run_matches(run, wanted):
                 done.add((run["env"], run["algo"], run["memory"], run["seed"]))
     for seed in args.seeds:  # seed-major: a study cut short still has every cell's first seeds
         for env in args.env:
@@ -485,6 +508,8 @@ def main(argv=None):
         if len(set(seeds_)) < len(seeds_):
             log(f"  note: {key[0]} / {group_label(key)} has a seed more than once; each run counts")
 
+    for stale in [*args.out.glob("behaviour_*.png"), *args.out.glob("tsne_*.png")]:
+        stale.unlink()  # this run's groups decide which of these exist; the other outputs are overwritten
     plot_training_curves(groups, args.out / "training_curves.png")
     plot_adaptation(groups, args.out / "adaptation.png")
     plot_tsne(groups, args.out)

@@ -28,14 +28,17 @@ TASK_SEED = 1337  # one fixed draw of the task sets, shared by every run, algori
 GOAL_RADIUS = 0.2  # success disc around the goal (point robot and ant)
 VELOCITY_BAND = 0.5  # cheetah's sparse bonus: |v - v*| <= 0.5
 SEED_PURPOSES = ("train", "eval", "test")  # training envs, periodic evaluation, final adaptation test
+SEED_STREAMS = ("env", "agent")  # an env's resets, or the agent's own noise (PEARL's z at evaluation)
 
 
-def derive_seed(run_seed, purpose, task=0, run=0):
-    """A seed of its own for every (run seed, purpose, task, run): SeedSequence mixes all four, so no two
-    runs, purposes, tasks or test runs share a random stream (seed + offset schemes overlap)."""
-    if purpose not in SEED_PURPOSES:
-        raise ValueError(f"unknown seed purpose {purpose!r}; expected one of {SEED_PURPOSES}")
+def derive_seed(run_seed, purpose, task=0, run=0, stream="env"):
+    """A seed of its own for every (run seed, purpose, task, run, stream): SeedSequence mixes them all, so
+    no two runs, purposes, tasks, test runs or streams share a random stream (seed + offset schemes overlap)."""
+    if purpose not in SEED_PURPOSES or stream not in SEED_STREAMS:
+        raise ValueError(f"unknown seed purpose {purpose!r} or stream {stream!r}; expected one of "
+                         f"{SEED_PURPOSES} and of {SEED_STREAMS}")
     entropy = [int(run_seed), SEED_PURPOSES.index(purpose), int(task), int(run)]
+    entropy += [SEED_STREAMS.index(stream)] if stream != "env" else []  # env seeds: the four numbers alone
     return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0])
 
 
@@ -146,12 +149,15 @@ class SparseHalfCheetahVelEnv(TaskMixin, HalfCheetahEnv):
     def _initialize_simulation(self):
         """gymnasium's half_cheetah.xml sets the total mass with the compiler attribute `settotalmass`,
         which MuJoCo 4 deprecates (a warning per model); compile without it and set the same total mass
-        of 14 the way MuJoCo's message advises (identical masses, inertias and derived constants)."""
+        the way MuJoCo's message advises (identical masses, inertias and derived constants)."""
         with open(self.fullpath) as file:
-            xml = re.sub(r'\s+settotalmass="14"', "", file.read())
-        model = mujoco.MjModel.from_xml_string(xml)
+            xml = file.read()
+        total_mass = float(re.search(r'settotalmass="([^"]+)"', xml).group(1))  # 14 in gymnasium's file
+        model = mujoco.MjModel.from_xml_string(re.sub(r'\s+settotalmass="[^"]+"', "", xml))
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)  # as gymnasium does
+        model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
         data = mujoco.MjData(model)
-        mujoco.mj_setTotalmass(model, 14.0)
+        mujoco.mj_setTotalmass(model, total_mass)
         mujoco.mj_setConst(model, data)
         return model, data
 
@@ -219,7 +225,8 @@ class AntSemiCircleEnv(TaskMixin, AntEnv):
 
 def make_test_envs(name, seed, purpose, runs):
     """The test-env set: one env per (test task, run), task-major (env i is task i // runs), each seeded
-    by derive_seed(seed, purpose, task, run); purpose "eval" (periodic) or "test" (final test)."""
+    by derive_seed(seed, purpose, task, run); purpose "eval" (periodic) or "test" (final test). Built
+    anew for every evaluation, so every periodic evaluation of a run sees the same start states."""
     test_envs = []
     for task in range(len(make_task_sets(name)[1])):
         for run in range(runs):

@@ -353,7 +353,10 @@ def collect(agent, envs, tasks, buffer, phases, args, rng):
         buffer.start_collection(task)  # the memory acts here: short memory forgets the task's older context
     for source, for_inference in phases:
         mu, var = prior(len(tasks), args.latent_dim, args.device)
-        if source == "posterior":  # a task with no context in its window yet starts from the prior (oyster)
+        # Posterior episodes infer z from the task's window. Where the window is still empty (short memory
+        # right after start_collection, with no prior episodes) the episode uses z ~ prior instead; oyster
+        # starts the first episode of every collection phase from the prior (README, "Where we differ").
+        if source == "posterior":
             ready = [i for i, task in enumerate(tasks) if buffer.num_inference_transitions(task) > 0]
             if ready:
                 contexts = [buffer.sample_context(tasks[i], args.context_size, rng) for i in ready]
@@ -389,7 +392,7 @@ def adaptation_test(agent, test_envs, runs, num_episodes, device, generator):
 def evaluate(agent, args, purpose, runs):
     """The adaptation test on fresh test envs with its own seeds and z-noise (never the training RNG)."""
     test_envs = make_test_envs(args.env, args.seed, purpose, runs)
-    generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose))
+    generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream="agent"))
     result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device, generator)
     result["tasks"] = test_envs[0].test_tasks
     return result
@@ -450,12 +453,16 @@ def eval_only(parser, args, algo):
         parser.error(f"--eval-only: the config in {path} lacks {', '.join(missing)}")
     saved = argparse.Namespace(**checkpoint["config"])
     saved.device, saved.final_runs = args.device, args.final_runs or saved.final_runs
-    env = make_env(saved.env)
-    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved).to(args.device)
+    if saved.env not in ENV_NAMES or not isinstance(saved.final_runs, int) or saved.final_runs < 1:
+        parser.error(f"--eval-only: the config in {path} has env {saved.env!r} and final_runs {saved.final_runs!r}")
     try:
+        env = make_env(saved.env)
+        agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved).to(args.device)
         agent.load_state_dict(checkpoint["model"])
-    except RuntimeError as error:
-        parser.error(f"--eval-only: {path} does not match the network built from its config: {error}")
+    except (TypeError, ValueError, RuntimeError) as error:  # config values or weights that do not fit
+        reason = str(error).strip().splitlines()[0][:120] if str(error).strip() else ""
+        parser.error(f"--eval-only: {path} does not match the network built from its config "
+                     f"({type(error).__name__}: {reason})")
     return final_test(agent, saved, path.parent / f"adaptation_eval_{time.time_ns()}.npz")
 
 
@@ -477,6 +484,7 @@ def main(argv=None):
     torch.manual_seed(args.seed)  # the training RNGs; evaluation has its own (see evaluate)
     rng = np.random.default_rng(args.seed)
 
+    # One training env per task collected in parallel; env slot i gets the "train" seed of run i.
     envs = [make_env(args.env, seed=derive_seed(args.seed, "train", run=i)) for i in range(args.tasks_per_iter)]
     train_tasks = envs[0].train_tasks
     obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]

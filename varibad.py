@@ -485,12 +485,16 @@ def eval_only(parser, args, algo):
         parser.error(f"--eval-only: the config in {path} lacks {', '.join(missing)}")
     saved = argparse.Namespace(**checkpoint["config"])
     saved.device, saved.final_runs = args.device, args.final_runs or saved.final_runs
-    env = make_env(saved.env)
-    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved).to(args.device)
+    if saved.env not in ENV_NAMES or not isinstance(saved.final_runs, int) or saved.final_runs < 1:
+        parser.error(f"--eval-only: the config in {path} has env {saved.env!r} and final_runs {saved.final_runs!r}")
     try:
+        env = make_env(saved.env)
+        agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved).to(args.device)
         agent.load_state_dict(checkpoint["model"])
-    except RuntimeError as error:
-        parser.error(f"--eval-only: {path} does not match the network built from its config: {error}")
+    except (TypeError, ValueError, RuntimeError) as error:  # config values or weights that do not fit
+        reason = str(error).strip().splitlines()[0][:120] if str(error).strip() else ""
+        parser.error(f"--eval-only: {path} does not match the network built from its config "
+                     f"({type(error).__name__}: {reason})")
     return final_test(agent, saved, path.parent / f"adaptation_eval_{time.time_ns()}.npz")
 
 
@@ -512,6 +516,7 @@ def main(argv=None):
     torch.manual_seed(args.seed)  # the training RNGs; evaluation draws none (see adaptation_test)
     rng = np.random.default_rng(args.seed)
 
+    # One training env per task collected in parallel; env slot i gets the "train" seed of run i.
     envs = [make_env(args.env, seed=derive_seed(args.seed, "train", run=i)) for i in range(args.tasks_per_iter)]
     train_tasks = envs[0].train_tasks
     obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]

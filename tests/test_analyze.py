@@ -1,5 +1,6 @@
 """analyze.py on small synthetic run folders with planted numbers (SPEC section 7)."""
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -141,11 +142,16 @@ def test_ablations_are_grouped_apart_and_named(tmp_path):
 
 
 def test_regeneration_is_byte_for_byte(tmp_path):
-    """The committed figures/ are reproducible from results/: two runs of analyze give identical files."""
+    """The committed figures/ are reproducible from results/: two processes (with different hash seeds)
+    write identical files, and stale outputs of an earlier grouping are removed."""
     runs = build_runs(tmp_path / "runs")
     first, second = tmp_path / "first", tmp_path / "second"
-    assert analyze.main([str(runs), "--out", str(first)]) == 0
-    assert analyze.main([str(runs), "--out", str(second)]) == 0
+    second.mkdir()
+    (second / "behaviour_point_pearl_long_old-setting.png").write_bytes(b"stale")
+    for out, hash_seed in ((first, "1"), (second, "123")):
+        result = subprocess.run([sys.executable, str(ROOT / "analyze.py"), str(runs), "--out", str(out)],
+                                capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHONHASHSEED=hash_seed))
+        assert result.returncode == 0, result.stderr
     names = sorted(path.name for path in first.iterdir())
     assert names == sorted(path.name for path in second.iterdir()) and "summary.md" in names
     for name in names:
@@ -169,6 +175,10 @@ def test_half_written_runs_are_skipped_with_a_message(tmp_path, capsys):
     (bad_config / "config.json").write_text('{"env": "point", "alg')
     bad_npz = make_run(runs, "point", "pearl", "short", 4, 1.0, [5] * 5)
     (bad_npz / "adaptation.npz").write_bytes(b"PK\x03\x04 truncated")
+    strings = make_run(runs, "point", "pearl", "short", 8, 1.0, [5] * 5)
+    with np.load(strings / "adaptation.npz") as data:
+        arrays = dict({key: data[key] for key in data.files}, returns=np.full((TASKS, RUNS, EPISODES), "x"))
+    np.savez(strings / "adaptation.npz", **arrays)
     garbage = make_run(runs, "point", "pearl", "short", 6, 1.0, [5] * 5)
     (garbage / "adaptation.npz").write_bytes(b"SECRET-BYTES " * 500)
     corrupt_member = make_run(runs, "point", "pearl", "short", 7, 1.0, [5] * 5)
@@ -192,6 +202,7 @@ def test_half_written_runs_are_skipped_with_a_message(tmp_path, capsys):
         (line,) = [line for line in err.splitlines() if line.startswith(f"skipping {folder}:")]
         assert "adaptation.npz unreadable" in line and len(line) - len(str(folder)) <= 200, line
     assert "SECRET" not in err
+    assert f"skipping {strings}: adaptation.npz array returns is not numeric" in err
     assert f"skipping {no_latents}: adaptation.npz lacks the array(s) latents" in err
     assert "found 1 runs in 1 groups" in err
     for name in ["training_curves.png", "adaptation.png", "tsne_point_pearl.png", "behaviour_point_pearl_short.png"]:
@@ -244,7 +255,10 @@ def test_bad_out_is_rejected_before_any_run_is_loaded(tmp_path, capsys, monkeypa
 def test_plan_prints_the_missing_cells_and_nothing_once_they_are_done(tmp_path, capsys):
     results = tmp_path / "results"
     make_run(results, "point", "pearl", "long", 0, 0.5, [1] * 5, command_line=["--env", "point", "--seed", "0"])
-    make_run(results, "point", "pearl", "short", 0, 0.5, [1] * 5, command_line=["--stale-beliefs"])  # another arm
+    make_run(results, "point", "pearl", "short", 0, 0.5, [1] * 5, command_line=["--stale-beliefs"],
+             stale_beliefs=True)  # another arm
+    make_run(results, "point", "varibad", "long", 1, 0.5, [1] * 5, command_line=["--kl-weight", "0.1"],
+             kl_weight=0.1)  # started with a flag the plain cell does not have: not that cell
     argv = ["plan", "--env", "point", "--algo", "pearl", "varibad", "--memory", "long", "short", "--seeds", "0-1",
             "--results", str(results)]
     assert analyze.main(argv) == 0

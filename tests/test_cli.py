@@ -139,6 +139,12 @@ def test_eval_only_rejects_files_that_are_not_checkpoints(algo, checkpoints, tmp
     del partial["config"]["hidden"]
     torch.save(partial, tmp_path / "partial.pt")
     expect_usage_error(algo, ["--eval-only", str(tmp_path / "partial.pt")], capsys, "lacks hidden")
+    for key, value, fragment in [("hidden", 32, "does not match the network"), ("latent_dim", "5", "does not match"),
+                                 ("alpha", 0.0, "does not match"), ("env", "moon", "has env 'moon'")]:
+        edited = torch.load(checkpoints[algo], weights_only=True)
+        edited["config"][key] = value
+        torch.save(edited, tmp_path / "edited.pt")
+        expect_usage_error(algo, ["--eval-only", str(tmp_path / "edited.pt")], capsys, fragment)
 
 
 @ALGOS

@@ -505,6 +505,8 @@ def test_derive_seed_gives_every_purpose_task_and_run_its_own_stream():
              for s in range(4) for p in envs.SEED_PURPOSES for t in range(20) for r in range(4)}
     assert len(set(seeds.values())) == len(seeds)  # no collisions, e.g. (s, run r + 1) vs (s + 1, run r)
     assert envs.derive_seed(3, "test", 5, 2) == seeds[(3, "test", 5, 2)]  # a pure function
+    agent = {envs.derive_seed(s, p, stream="agent") for s in range(4) for p in envs.SEED_PURPOSES}
+    assert len(agent) == 12 and not agent & set(seeds.values())  # PEARL's z-noise shares no env's seed
     with pytest.raises(ValueError, match="unknown seed purpose"):
         envs.derive_seed(0, "final")
 
