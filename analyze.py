@@ -25,7 +25,8 @@ import re
 import shlex
 import sys
 import tempfile
-from collections import defaultdict
+import textwrap
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import matplotlib
@@ -66,9 +67,20 @@ def seeds(n):
     return f"{n} seed" + "s" * (n != 1)
 
 
-def group_label(key):
+def group_label(key, width=None):
     _, algo, memory, setting = key
-    return f"{algo} / {memory}" + (f" / {setting}" if setting else "")
+    label = f"{algo} / {memory}" + (f" / {setting}" if setting else "")
+    return textwrap.fill(label, width, subsequent_indent="    ") if width else label
+
+
+def figure_legend(fig, axes):
+    """One legend for the whole figure, below the plots (group names can be long)."""
+    entries = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(label, handle)
+    if entries:
+        fig.legend(entries.values(), entries.keys(), loc="outside lower center", fontsize=7, ncols=1 + (len(entries) > 4))
 
 
 def style(key, groups):
@@ -149,17 +161,25 @@ def load_run(folder):
 
 
 def group_runs(runs):
-    """{(env, algo, memory, setting): runs sorted by seed}. `setting` names the config values in which the
-    runs of one env and algo differ (bookkeeping and the seed aside), e.g. "stale_beliefs=True"."""
+    """{(env, algo, memory, setting): runs sorted by seed}. Runs of one env and algo that differ in a config
+    value (bookkeeping and the seed aside) are in different groups; `setting` names the values in which a
+    group departs from the most common one among those runs, e.g. "stale_beliefs=True" ("" for none)."""
     families = defaultdict(list)
     for run in runs:
         families[(run["env"], run["algo"])].append(run)
     groups = defaultdict(list)
     for (env, algo), members in families.items():
         keys = sorted({key for run in members for key in run["config"]} - BOOKKEEPING - {"env", "algo", "memory"})
-        differing = [key for key in keys if len({json.dumps(run["config"].get(key)) for run in members}) > 1]
+        values = {key: Counter(json.dumps(run["config"][key]) for run in members if key in run["config"]).most_common()
+                  for key in keys}
+        common = {key: counts[0][0] for key, counts in values.items()  # one value held by a strict majority
+                  if len(counts) == 1 or counts[0][1] > counts[1][1]}
+
+        def value(run, key):  # a run from before a flag existed is taken to have its common value
+            return json.dumps(run["config"][key]) if key in run["config"] else common.get(key, "null")
         for run in members:
-            setting = " ".join(f"{key}={run['config'].get(key)}" for key in differing)
+            setting = " ".join(f"{key}={json.loads(value(run, key))}" for key in keys
+                               if len(values[key]) > 1 and value(run, key) != common.get(key))
             groups[(env, algo, run["memory"], setting)].append(run)
     return {key: sorted(members, key=lambda run: (run["seed"], str(run["folder"])))
             for key, members in sorted(groups.items())}
@@ -208,9 +228,8 @@ def plot_training_curves(groups, path):
                 continue
             for ax, metric in ((top, "returns"), (bottom, "success")):
                 grid, mean, std = mean_over_seeds([(c["steps"], c[metric].mean(axis=1)) for c in curves])
-                kwargs = style(key, groups)
-                kwargs["marker"] = kwargs["marker"] if len(grid) == 1 else None  # a lone point needs a marker
-                ax.plot(grid, mean, label=f"{group_label(key)} ({seeds(len(curves))})", **kwargs)
+                kwargs = dict(style(key, groups), markersize=4, markevery=max(1, len(grid) // 6))
+                ax.plot(grid, mean, label=f"{group_label(key, 75)} ({seeds(len(curves))})", **kwargs)
                 ax.fill_between(grid, mean - std, mean + std, color=kwargs["color"], alpha=0.2, linewidth=0)
         top.set_title(env)
         top.set_ylabel("eval return (mean over episodes)")
@@ -218,12 +237,11 @@ def plot_training_curves(groups, path):
         bottom.set_xlabel("env steps")
         bottom.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         bottom.set_ylim(-0.05, 1.05)
-        if top.lines:
-            top.legend(fontsize=7)
-        else:
+        if not top.lines:
             top.text(0.5, 0.5, "no evaluation rows yet", transform=top.transAxes, ha="center")
         for ax in (top, bottom):
             ax.grid(alpha=0.3)
+    figure_legend(fig, axes[0])
     fig.suptitle("Training: periodic evaluation on the test tasks (mean ± std over seeds)")
     save(fig, path)
 
@@ -246,15 +264,15 @@ def plot_adaptation(groups, path):
                 per_seed = episode_means(runs, metric)
                 episodes = np.arange(1, per_seed.shape[1] + 1) + 0.08 * (i - (len(members) - 1) / 2)  # dodge
                 ax.errorbar(episodes, per_seed.mean(axis=0), yerr=per_seed.std(axis=0), capsize=3,
-                            label=f"{group_label(key)} ({seeds(len(runs))})", **style(key, groups))
+                            label=f"{group_label(key, 75)} ({seeds(len(runs))})", **style(key, groups))
             ax.set_ylabel(label or metric_label(env), fontsize=8 if env == "cheetah" else None)
             if metric == "success":
                 ax.set_ylim(-0.05, 1.05)
             ax.set_xticks(range(1, max(episode_means(runs, "returns").shape[1] for _, runs in members) + 1))
             ax.grid(alpha=0.3)
         axes[0, col].set_title(env)
-        axes[0, col].legend(fontsize=7)
         axes[len(metrics) - 1 if env == "cheetah" else 1, col].set_xlabel("episode of the test run")
+    figure_legend(fig, axes[0])
     fig.suptitle("Final adaptation test: mean over tasks and runs, error bars = std over seeds")
     save(fig, path)
 
@@ -279,8 +297,8 @@ def plot_tsne(groups, out):
             colours = np.repeat(param, latents.shape[1])
             keep = np.isfinite(points).all(axis=1)
             points, colours = points[keep], colours[keep]
-            ax.set_title(f"{key[2]} memory{' / ' + key[3] if key[3] else ''}\n(seed {run['seed']}, "
-                         f"{tasks.shape[0]} tasks x {latents.shape[1]} runs)", fontsize=8)
+            title = textwrap.fill(f"{key[2]} memory{' / ' + key[3] if key[3] else ''}", 40)
+            ax.set_title(f"{title}\n(seed {run['seed']}, {tasks.shape[0]} tasks x {latents.shape[1]} runs)", fontsize=8)
             ax.set_xticks([]), ax.set_yticks([])
             if len(points) < 5:
                 ax.text(0.5, 0.5, f"too few latents for t-SNE ({len(points)})", transform=ax.transAxes, ha="center")
@@ -350,8 +368,8 @@ def plot_behaviour(groups, out, num_tasks=3):
                 draw_paths(ax, paths, tasks[task, :2], adaptation["success"][task, 0], colours)
             ax.grid(alpha=0.3)
         axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1))
-        fig.suptitle(f"{env} / {group_label(key)} memory (seed {run['seed']}): test tasks, run 0, "
-                     f"episodes 1-{episodes}", fontsize=10)
+        fig.suptitle(textwrap.fill(f"{env} / {group_label(key)} memory (seed {run['seed']}): test tasks, run 0, "
+                                   f"episodes 1-{episodes}", 110), fontsize=10)
         save(fig, out / f"behaviour_{env}_{algo}_{memory}{setting_slug(setting)}.png")
 
 
@@ -362,7 +380,8 @@ def write_summary(groups, path):
              "then mean ± std (ddof=0) over seeds. Success: the goal region was reached (point, ant); the "
              "velocity band |v - v*| <= 0.5 was held over the episode's second half (cheetah, whose mean "
              "|v - v*| there is the speed error, lower is better). A group's setting names the config "
-             "values in which it differs from the other runs of its env and algo.", ""]
+             "values in which it departs from the most common value among the runs of its env and algo "
+             "(default: none).", ""]
     for env in sorted({key[0] for key in groups}):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
         episodes = max(episode_means(runs, "returns").shape[1] for _, runs in members)

@@ -275,3 +275,19 @@ def test_plan_rejects_bad_seeds(capsys):
     with pytest.raises(SystemExit) as exit_info:
         analyze.main(["plan", "--env", "point", "--algo", "pearl", "--memory", "long", "--seeds", "4-1"])
     assert exit_info.value.code == 2 and "seeds must look like" in capsys.readouterr().err
+
+
+def test_groups_are_named_by_their_departure_from_the_most_common_setting(tmp_path, capsys):
+    """Three default seeds and one ablation: the default group is "default", the ablation names its value;
+    a key that an older run's config lacks is not a difference (that run pools with the default)."""
+    runs = tmp_path / "runs"
+    for seed in (0, 1):
+        make_run(runs, "point", "varibad", "long", seed, 0.8, [1] * 5, kl_weight=0.01, rollouts_per_task=1)
+    make_run(runs, "point", "varibad", "long", 2, 0.6, [1] * 5, kl_weight=0.01)  # older: no rollouts_per_task
+    make_run(runs, "point", "varibad", "long", 3, 0.2, [1] * 5, kl_weight=0.1, rollouts_per_task=1)
+    out = tmp_path / "figures"
+    assert analyze.main([str(runs), "--out", str(out)]) == 0
+    rows = summary_rows((out / "summary.md").read_text(encoding="utf-8"))
+    assert "| 0, 1, 2 |" in rows[("point", "varibad", "long", "default")]
+    assert "| 3 |" in rows[("point", "varibad", "long", "kl_weight=0.1")]
+    assert len(rows) == 3  # the header and the two groups
