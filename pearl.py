@@ -31,10 +31,16 @@ from envs import ENV_NAMES, derive_seed, make_env, make_test_envs
 # reward_scale multiplies rewards in the Bellman target (oyster): with alpha it sets the entropy weight
 # (effective alpha = alpha / reward_scale), and it sets the critic loss against the KL term.
 ENV_DEFAULTS = {
-    "point": dict(iterations=150, reward_scale=10.0, alpha=1.0, rl_updates_per_iter=300, tasks_per_iter=5),
-    "point-dense": dict(iterations=300, reward_scale=10.0, alpha=1.0, rl_updates_per_iter=300, tasks_per_iter=5),
-    "cheetah": dict(iterations=200, reward_scale=5.0, alpha=1.0, rl_updates_per_iter=500, tasks_per_iter=5),
-    "ant": dict(iterations=200, reward_scale=5.0, alpha=1.0, rl_updates_per_iter=500, tasks_per_iter=5),
+    # point: oyster's sparse-point-robot.json SAC setting (discount 0.9, reward scale 100, kl_lambda 1);
+    # the README's tuning section has the runs that chose it.
+    "point": dict(iterations=150, gamma=0.9, reward_scale=100.0, alpha=1.0, kl_lambda=1.0,
+                  rl_updates_per_iter=300, tasks_per_iter=5),
+    "point-dense": dict(iterations=300, gamma=0.99, reward_scale=10.0, alpha=1.0, kl_lambda=0.1,
+                        rl_updates_per_iter=300, tasks_per_iter=5),
+    "cheetah": dict(iterations=200, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
+                    rl_updates_per_iter=500, tasks_per_iter=5),
+    "ant": dict(iterations=200, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
+                rl_updates_per_iter=500, tasks_per_iter=5),
 }
 EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads")  # what --eval-only takes from the command line
 
@@ -95,12 +101,12 @@ def parse_args(argv=None):
     p.add_argument("--encoder-hidden", type=positive_int, default=128, help="width of the context encoder")
     # SAC and the KL term
     p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of every network")
-    p.add_argument("--gamma", type=positive_float, default=0.99, help="discount")
+    p.add_argument("--gamma", type=positive_float, help="discount (per-env default)")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
     p.add_argument("--reward-scale", type=positive_float, help="reward multiplier in the critic (per-env default)")
     p.add_argument("--alpha", type=positive_float, help="entropy temperature (per-env default)")
     p.add_argument("--autotune", action="store_true", help="learn alpha towards entropy -act_dim")
-    p.add_argument("--kl-lambda", type=float, default=0.1, help="weight of KL(q(z|c) || N(0, I)) in the loss")
+    p.add_argument("--kl-lambda", type=float, help="weight of KL(q(z|c) || N(0, I)) in the loss (per-env default)")
     p.add_argument("--dense-critic", action="store_true", help="critic learns from the dense reward (oyster)")
     # Data collection and updates, per iteration
     p.add_argument("--initial-episodes", type=positive_int, default=2, help="prior episodes per train task, iter 0")
@@ -119,7 +125,7 @@ def parse_args(argv=None):
     p.add_argument("--eval-every", type=positive_int, default=10, help="iterations between periodic evaluations")
     p.add_argument("--eval-runs", type=positive_int, default=1, help="runs per test task in a periodic evaluation")
     p.add_argument("--eval-episodes", type=positive_int, default=5, help="episodes per test run")
-    p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 4, "
+    p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 10, "
                    "paper 40; with --eval-only the checkpoint's)")
     args = p.parse_args(argv)
     if args.eval_only:
@@ -141,7 +147,7 @@ def parse_args(argv=None):
 def check_args(p, args):
     """Resolve the per-env defaults and reject settings that would fail later, before any run folder exists."""
     if args.final_runs is None:
-        args.final_runs = 4
+        args.final_runs = 10
     for key, value in ENV_DEFAULTS[args.env].items():
         if getattr(args, key) is None:
             setattr(args, key, value)

@@ -30,10 +30,16 @@ from envs import ENV_NAMES, derive_seed, make_env, make_test_envs
 
 # Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
 ENV_DEFAULTS = {
-    "point": dict(iterations=200, alpha=0.05, rl_updates_per_iter=250, vae_updates_per_iter=25, tasks_per_iter=5),
-    "point-dense": dict(iterations=100, alpha=0.1, rl_updates_per_iter=250, vae_updates_per_iter=25, tasks_per_iter=5),
-    "cheetah": dict(iterations=60, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25, tasks_per_iter=3),
-    "ant": dict(iterations=60, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25, tasks_per_iter=3),
+    # point: BOReL's SAC discount 0.9 and entropy weight 0.01 (args_point_robot_sparse.py), chosen on tuning
+    # seeds (README, "Tuning runs")
+    "point": dict(iterations=200, gamma=0.9, alpha=0.01, rl_updates_per_iter=250, vae_updates_per_iter=25,
+                  tasks_per_iter=5),
+    "point-dense": dict(iterations=100, gamma=0.99, alpha=0.1, rl_updates_per_iter=250, vae_updates_per_iter=25,
+                        tasks_per_iter=5),
+    "cheetah": dict(iterations=60, gamma=0.99, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25,
+                    tasks_per_iter=3),
+    "ant": dict(iterations=60, gamma=0.99, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25,
+                tasks_per_iter=3),
 }
 EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads")  # what --eval-only takes from the command line
 
@@ -93,7 +99,7 @@ def parse_args(argv=None):
     # SAC and the ELBO
     p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor, critic and alpha")
     p.add_argument("--vae-lr", type=positive_float, default=1e-3, help="Adam learning rate of encoder and decoder")
-    p.add_argument("--gamma", type=positive_float, default=0.99, help="discount")
+    p.add_argument("--gamma", type=positive_float, help="discount (per-env default)")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
     p.add_argument("--alpha", type=positive_float, help="entropy temperature (per-env default)")
     p.add_argument("--autotune", action="store_true", help="learn alpha towards entropy -act_dim")
@@ -121,7 +127,7 @@ def parse_args(argv=None):
     p.add_argument("--eval-every", type=positive_int, default=10, help="iterations between periodic evaluations")
     p.add_argument("--eval-runs", type=positive_int, default=1, help="runs per test task in a periodic evaluation")
     p.add_argument("--eval-episodes", type=positive_int, default=5, help="episodes per test run")
-    p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 4, "
+    p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 10, "
                    "paper 40; with --eval-only the checkpoint's)")
     args = p.parse_args(argv)
     if args.eval_only:
@@ -143,7 +149,7 @@ def parse_args(argv=None):
 def check_args(p, args):
     """Resolve the per-env defaults and reject settings that would fail later, before any run folder exists."""
     if args.final_runs is None:
-        args.final_runs = 4
+        args.final_runs = 10
     for key, value in ENV_DEFAULTS[args.env].items():
         if getattr(args, key) is None:
             setattr(args, key, value)
