@@ -46,8 +46,10 @@ except ImportError:  # envs needs gymnasium and mujoco; the figures do not
 CHEETAH_DT = 0.05  # HalfCheetah-v5: frame_skip 5 x timestep 0.01 s
 SPEED_BAND = 0.5  # the cheetah's sparse bonus band |v - v*| <= 0.5 (SPEC section 2)
 ADAPTATION_KEYS = ("returns", "success", "latents", "tasks", "positions")
-# Config fields that never make two runs different experiments (besides the seed).
-BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "versions", "command_line"}
+# Config fields that never make two runs different experiments (besides the seed); the evaluation
+# sample sizes are among them because evaluating never changes the training run (SPEC section 6).
+BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "versions", "command_line",
+               "eval_every", "eval_runs", "final_runs"}
 PLAN_FIXED_FLAGS = {"env", "memory", "seed", "out", "threads", "device"}  # set by the plan itself
 MEMORY_COLOURS = {"long": "tab:blue", "short": "tab:orange", "short-all": "tab:green"}
 ALGO_LINES = {"pearl": "-", "varibad": "--"}
@@ -156,8 +158,12 @@ def load_run(folder):
         return f"progress.csv unreadable ({type(error).__name__})"
     if not rows:
         return "progress.csv is empty"
+    try:
+        cost = {key: float(rows[-1][key]) for key in ("env_steps", "wall_time_s")}
+    except (KeyError, TypeError, ValueError):
+        return "progress.csv lacks a numeric env_steps / wall_time_s in its last row"
     return dict(folder=folder, env=str(env), algo=str(algo), memory=str(memory), seed=seed, config=config,
-                curve=read_eval_rows(rows), adaptation=adaptation)
+                curve=read_eval_rows(rows), adaptation=adaptation, **cost)
 
 
 def group_runs(runs):
@@ -398,8 +404,26 @@ def write_summary(groups, path):
                           else "–" for k in range(episodes)]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
+        lines += per_run_table(env, members, episodes)
     path.write_text("\n".join(lines), encoding="utf-8")
     log(f"wrote {path}")
+
+
+def per_run_table(env, members, episodes):
+    """Every run's final-test success per episode and its cost (progress.csv's last row)."""
+    header = ["algo", "memory", "setting", "seed", "test runs"] + [f"success ep {k + 1}" for k in range(episodes)]
+    lines = [f"### {env}: every run", "", "| " + " | ".join(header + ["env steps", "wall s"]) + " |",
+             "|" + " --- |" * (len(header) + 2)]
+    for (_, algo, memory, setting), runs in members:
+        for run in runs:
+            success = run["adaptation"]["success"].mean(axis=(0, 1))
+            cells = [algo, memory, setting or "default", str(run["seed"]), str(run["adaptation"]["success"].shape[1])]
+            cells += [f"{success[k]:.3f}" if k < len(success) else "–" for k in range(episodes)]
+            lines.append("| " + " | ".join(cells + [f"{run['env_steps']:,.0f}", f"{run['wall_time_s']:.0f}"]) + " |")
+    total = sum(run["wall_time_s"] for _, runs in members for run in runs)
+    count = sum(len(runs) for _, runs in members)
+    return lines + ["", f"{count} runs, {total:,.0f} s of training wall time in all ({total / 3600:.2f} h; "
+                    "with --threads 1 about the CPU time).", ""]
 
 
 # ----------------------------------------------------------------------------- plan

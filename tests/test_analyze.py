@@ -101,8 +101,10 @@ def test_every_output_is_written(output, name):
 
 
 def summary_rows(text):
+    """The rows of the mean ± std tables (not the per-run tables), keyed by env, algo, memory, setting."""
+    tables = [block for block in text.split("\n\n") if block.startswith("| env |")]
     return {tuple(cell.strip() for cell in line.strip("|").split("|")[:4]): line
-            for line in text.splitlines() if line.startswith("| ") and "---" not in line}
+            for table in tables for line in table.splitlines() if "---" not in line}
 
 
 def test_summary_holds_the_planted_numbers(output):
@@ -119,10 +121,22 @@ def test_summary_holds_the_planted_numbers(output):
     assert cheetah.count("0.75 ± 0.00") == 5 and cheetah.count("0.25 ± 0.00") == 5 and "-100.00 ± 0.00" in cheetah
     assert "speed error ep 1" in text and "success ep 5" in text and "return ep 5" in text
     assert text.index("| cheetah |") < text.index("| point | pearl") < text.index("| point | varibad")
-    # A valid markdown table: every row of a section has as many cells as its header.
-    for section in text.split("## ")[1:]:
-        widths = {len(line.strip("|").split("|")) for line in section.splitlines() if line.startswith("|")}
-        assert widths == {5 + (3 if section.startswith("cheetah") else 2) * 5}, section
+    # Valid markdown tables: every row of a table has as many cells as its header.
+    tables = [block for block in text.split("\n\n") if block.startswith("|")]
+    assert len(tables) == 4  # per env: mean ± std over seeds, then every run
+    for table in tables:
+        assert len({len(line.strip("|").split("|")) for line in table.splitlines()}) == 1, table
+
+
+def test_summary_lists_every_run_with_its_cost(output):
+    """The per-run table: each run's success per episode, test runs, env steps and wall time, and the total."""
+    text = (output / "summary.md").read_text(encoding="utf-8")
+    point = text[text.index("### point: every run"):]
+    rows = [line for line in point.splitlines() if line.startswith("| pearl") or line.startswith("| varibad")]
+    # pearl long seed 1: 2 eval rows -> 4 progress rows, last row env_steps 4000 and wall_time_s 4.5
+    assert rows[1] == "| pearl | long | default | 1 | 5 | 0.400 | 0.400 | 0.400 | 0.400 | 0.400 | 4,000 | 4 |"
+    assert rows[2].startswith("| varibad | short | default | 0 | 5 | 0.500 |") and rows[2].endswith("| 6,000 | 8 |")
+    assert "3 runs, 20 s of training wall time in all" in point  # 7.5 + 4.5 + 7.5 = 19.5
 
 
 def test_ablations_are_grouped_apart_and_named(tmp_path):
@@ -283,7 +297,8 @@ def test_groups_are_named_by_their_departure_from_the_most_common_setting(tmp_pa
     runs = tmp_path / "runs"
     for seed in (0, 1):
         make_run(runs, "point", "varibad", "long", seed, 0.8, [1] * 5, kl_weight=0.01, rollouts_per_task=1)
-    make_run(runs, "point", "varibad", "long", 2, 0.6, [1] * 5, kl_weight=0.01)  # older: no rollouts_per_task
+    # older: no rollouts_per_task; a larger final test and rarer evaluation are not a setting either
+    make_run(runs, "point", "varibad", "long", 2, 0.6, [1] * 5, kl_weight=0.01, final_runs=10, eval_every=50)
     make_run(runs, "point", "varibad", "long", 3, 0.2, [1] * 5, kl_weight=0.1, rollouts_per_task=1)
     out = tmp_path / "figures"
     assert analyze.main([str(runs), "--out", str(out)]) == 0
