@@ -11,15 +11,19 @@ the default as if it were another seed; each group is named by those values. Wri
   adaptation.png                    return, success (and the cheetah's speed error) per test episode
   tsne_<env>_<algo>.png             t-SNE of the final latents, one panel per group
   behaviour_<env>_<algo>_<group>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
-  summary.md                        the final test per episode as mean ± std over seeds
+  summary.md                        the final test per episode as mean ± std over seeds, and every run
 Success is "the goal region was reached" (point, ant) or "the velocity band was held over the episode's
 second half" (cheetah, whose mean |v - v*| there is the separate `speed_error`). Half-written run
 folders are skipped with a message on stderr. `plan` prints one command per (seed, env, algo, memory)
-cell that has no finished run under --results yet, for xargs, GNU parallel or a Slurm array.
+cell that has no finished run under --results yet (one whose settings equal what the cell's command
+resolves to with today's defaults), for xargs, GNU parallel or a Slurm array.
 """
 import argparse
+import contextlib
 import csv
 import hashlib
+import importlib
+import io
 import json
 import re
 import shlex
@@ -50,7 +54,6 @@ ADAPTATION_KEYS = ("returns", "success", "latents", "tasks", "positions")
 # sample sizes are among them because evaluating never changes the training run (SPEC section 6).
 BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "versions", "command_line",
                "eval_every", "eval_runs", "final_runs"}
-PLAN_FIXED_FLAGS = {"env", "memory", "seed", "out", "threads", "device"}  # set by the plan itself
 MEMORY_COLOURS = {"long": "tab:blue", "short": "tab:orange", "short-all": "tab:green"}
 ALGO_LINES = {"pearl": "-", "varibad": "--"}
 SETTING_MARKERS = "osD^vP*X"  # one per setting of the same algo and memory
@@ -438,36 +441,24 @@ def parse_seeds(text):
     return sorted(set(seeds_))
 
 
-def flag_settings(tokens):
-    """Command-line flags -> {key: value as text}: "--kl-weight 0.1 --stale-beliefs" -> {kl_weight: "0.1",
-    stale_beliefs: "True"}; flags the plan sets itself are dropped."""
-    settings, i = {}, 0
-    while i < len(tokens):
-        name, _, value = tokens[i].partition("=")
-        if not name.startswith("--"):
-            raise ValueError(f"expected a --flag, got {tokens[i]!r}")
-        if not value and i + 1 < len(tokens) and not tokens[i + 1].startswith("--"):
-            value, i = tokens[i + 1], i + 1
-        settings[name[2:].replace("-", "_")] = value or "True"
-        i += 1
-    return {key: value for key, value in settings.items() if key not in PLAN_FIXED_FLAGS}
-
-
-def same_value(text, value):
-    """Does a flag's text (as typed) equal a config value? Numbers compare as numbers, flags as True."""
+def resolved_config(parser, algo, env, memory, extra):
+    """The settings a cell's command resolves to with today's defaults, from the script's own parse_args
+    (so a run made before a default changed does not count as done)."""
+    script = importlib.import_module(algo)  # pearl.py / varibad.py next to this file
+    messages = io.StringIO()
     try:
-        return float(text) == float(value)
-    except (TypeError, ValueError):
-        return text == str(value)
+        with contextlib.redirect_stderr(messages):
+            _, args = script.parse_args(["--env", env, "--memory", memory, *extra])
+    except SystemExit:
+        reason = messages.getvalue().strip().splitlines()[-1].partition("error: ")[2]
+        parser.error(f"{shlex.join([f'{algo}.py', '--env', env, '--memory', memory, *extra])}: {reason}")
+    return {key: value for key, value in vars(args).items() if key not in BOOKKEEPING}
 
 
-def run_matches(run, wanted):
-    """A run counts for a plan cell when its config has the values of the flags after `--` and it was
-    started with no other flags (the plan's own flags aside); write flags out in full, e.g. --kl-weight."""
-    config = run["config"]
-    started_with = flag_settings(config.get("command_line", []))
-    return (set(started_with) <= set(wanted)
-            and all(key in config and same_value(text, config[key]) for key, text in wanted.items()))
+def run_matches(run, expected):
+    """A finished run counts for a plan cell when every setting it recorded equals what the cell's command
+    resolves to today; a setting that an older run's config lacks (a newer flag) is taken to match."""
+    return all(key not in run["config"] or run["config"][key] == value for key, value in expected.items())
 
 
 def plan(argv):
@@ -482,17 +473,16 @@ def plan(argv):
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1: runs in parallel)")
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
     args = parser.parse_args(argv[:len(argv) - len(extra) - (1 if "--" in argv else 0)])
-    try:
-        wanted = flag_settings(extra)
-    except ValueError as error:
-        parser.error(f"extra flags after --: {error}")
     if args.results.exists() and not args.results.is_dir():
         parser.error(f"--results {args.results} is not a directory")
+    expected = {(env, algo, memory): resolved_config(parser, algo, env, memory, extra)
+                for env in args.env for algo in args.algo for memory in args.memory}
     done = set()
     if args.results.is_dir():
         for run in load_runs(args.results)[0]:
-            if run_matches(run, wanted):
-                done.add((run["env"], run["algo"], run["memory"], run["seed"]))
+            cell = (run["env"], run["algo"], run["memory"])
+            if cell in expected and run_matches(run, expected[cell]):
+                done.add((*cell, run["seed"]))
     for seed in args.seeds:  # seed-major: a study cut short still has every cell's first seeds
         for env in args.env:
             for algo in args.algo:

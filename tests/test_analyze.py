@@ -267,22 +267,34 @@ def test_bad_out_is_rejected_before_any_run_is_loaded(tmp_path, capsys, monkeypa
 
 
 def test_plan_prints_the_missing_cells_and_nothing_once_they_are_done(tmp_path, capsys):
+    """A finished run counts for a cell when its settings equal what the cell's command resolves to today."""
     results = tmp_path / "results"
-    make_run(results, "point", "pearl", "long", 0, 0.5, [1] * 5, command_line=["--env", "point", "--seed", "0"])
-    make_run(results, "point", "pearl", "short", 0, 0.5, [1] * 5, command_line=["--stale-beliefs"],
-             stale_beliefs=True)  # another arm
-    make_run(results, "point", "varibad", "long", 1, 0.5, [1] * 5, command_line=["--kl-weight", "0.1"],
-             kl_weight=0.1)  # started with a flag the plain cell does not have: not that cell
+    make_run(results, "point", "pearl", "long", 0, 0.5, [1] * 5, kl_lambda=1.0)  # today's point default: done
+    make_run(results, "point", "pearl", "short", 0, 0.5, [1] * 5, kl_lambda=0.5)  # another arm
+    make_run(results, "point", "varibad", "long", 1, 0.5, [1] * 5, kl_weight=0.1)  # another arm
+    make_run(results, "point", "varibad", "short", 0, 0.5, [1] * 5, gamma=0.99)  # from before the default changed
     argv = ["plan", "--env", "point", "--algo", "pearl", "varibad", "--memory", "long", "short", "--seeds", "0-1",
             "--results", str(results)]
     assert analyze.main(argv) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 7 and lines[0] == f"python pearl.py --env point --memory short --seed 0 --threads 1 --out {results}"
     assert not any("pearl.py --env point --memory long --seed 0 " in line for line in lines)  # that cell is done
-    assert analyze.main(argv + ["--", "--stale-beliefs"]) == 0
+    assert any("varibad.py --env point --memory short --seed 0 " in line for line in lines)
+    pearl_argv = argv[:5] + argv[6:]
+    assert analyze.main(pearl_argv + ["--", "--kl-lambda", "0.5"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert len(lines) == 7 and all(line.endswith(" --stale-beliefs") for line in lines)
+    assert len(lines) == 3 and all(line.endswith(" --kl-lambda 0.5") for line in lines)
     assert "pearl.py --env point --memory long --seed 0" in lines[0]
+
+
+def test_plan_rejects_flags_the_script_rejects(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        analyze.main(["plan", "--env", "point", "--algo", "pearl", "--memory", "long", "--seeds", "0",
+                      "--results", str(tmp_path), "--", "--stale-beliefs"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.strip().splitlines()[-1] == (
+        "analyze.py plan: error: pearl.py --env point --memory long --stale-beliefs: "
+        "unrecognized arguments: --stale-beliefs")
 
 
 def test_plan_rejects_bad_seeds(capsys):
