@@ -11,9 +11,11 @@ the default as if it were another seed; each group is named by those values. Wri
   adaptation.png                    return, success (and the cheetah's speed error) per test episode
   tsne_<env>_<algo>.png             t-SNE of the final latents, one panel per group
   behaviour_<env>_<algo>_<group>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
+  paths_<env>.png                   point, ant: every group's paths for one test goal (the paper's Fig. 9-10)
   summary.md                        the final test per episode as mean ± std over seeds, and every run
 Success is "the goal region was reached" (point, ant) or "the velocity band was held over the episode's
-second half" (cheetah, whose mean |v - v*| there is the separate `speed_error`). Half-written run
+second half" (cheetah, whose mean |v - v*| there is the separate `speed_error`); the ant also gets
+`final_distance`, the distance to the goal at an episode's last step (standing still: 1). Half-written run
 folders are skipped with a message on stderr. `plan` prints one command per (seed, env, algo, memory)
 cell that has no finished run under --results yet (one whose settings equal what the cell's command
 resolves to with today's defaults), for xargs, GNU parallel or a Slurm array.
@@ -50,6 +52,10 @@ except ImportError:  # envs needs gymnasium and mujoco; the figures do not
 CHEETAH_DT = 0.05  # HalfCheetah-v5: frame_skip 5 x timestep 0.01 s
 SPEED_BAND = 0.5  # the cheetah's sparse bonus band |v - v*| <= 0.5 (SPEC section 2)
 ADAPTATION_KEYS = ("returns", "success", "latents", "tasks", "positions")
+# The metric an env adds to success and return: the cheetah stores its speed error; the ant's distance to
+# the goal at the end of an episode is computed from the stored positions (how far it walked, issue 11).
+EXTRA_METRICS = {"cheetah": ("speed_error", "speed error", "speed error |v - v*| (2nd half)"),
+                 "ant": ("final_distance", "final distance", "distance to the goal at the end")}
 # Config fields that never make two runs different experiments (besides the seed); the evaluation
 # sample sizes are among them because evaluating never changes the training run (SPEC section 6).
 BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "versions", "command_line",
@@ -154,6 +160,10 @@ def load_run(folder):
         bad = (wrong or ["returns"])[0]
         return f"adaptation.npz arrays have inconsistent shapes (returns {shape}, {bad} {adaptation[bad].shape})"
 
+    if env == "ant":
+        final_xy = adaptation["positions"][..., -1, :]  # [tasks, runs, episodes, 2]
+        adaptation["final_distance"] = np.linalg.norm(final_xy - adaptation["tasks"][:, None, None, :2], axis=-1)
+
     try:
         with open(folder / "progress.csv", newline="") as file:
             rows = list(csv.DictReader(file))
@@ -256,31 +266,31 @@ def plot_training_curves(groups, path):
 
 
 def plot_adaptation(groups, path):
+    """Return and success per test episode (the paper's Fig. 8), and a third row with the env's extra metric
+    (the cheetah's speed error, the ant's final distance; blank for the point robot)."""
     envs = sorted({key[0] for key in groups})
-    metrics = [("returns", "return"), ("success", None)]
-    if "cheetah" in envs:  # the cheetah's speed error gets a row of its own (blank for the other envs)
-        metrics.append(("speed_error", "cheetah: mean |v - v*| (2nd half)"))
-    fig, axes = plt.subplots(len(metrics), len(envs), figsize=(4.5 * len(envs), 3.2 * len(metrics)),
-                             squeeze=False, layout="constrained")
+    rows = 2 + any(env in EXTRA_METRICS for env in envs)
+    fig, axes = plt.subplots(rows, len(envs), figsize=(4.5 * len(envs), 3.2 * rows), squeeze=False,
+                             layout="constrained")
     for col, env in enumerate(envs):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
-        for row, (metric, label) in enumerate(metrics):
-            ax = axes[row, col]
-            if metric == "speed_error" and env != "cheetah":
-                ax.axis("off")
-                continue
+        metrics = [("returns", "return"), ("success", metric_label(env))]
+        metrics += [EXTRA_METRICS[env][::2]] if env in EXTRA_METRICS else []
+        for ax, (metric, label) in zip(axes[:, col], metrics):
             for i, (key, runs) in enumerate(members):
                 per_seed = episode_means(runs, metric)
                 episodes = np.arange(1, per_seed.shape[1] + 1) + 0.08 * (i - (len(members) - 1) / 2)  # dodge
                 ax.errorbar(episodes, per_seed.mean(axis=0), yerr=per_seed.std(axis=0), capsize=3,
                             label=f"{group_label(key, 75)} ({seeds(len(runs))})", **style(key, groups))
-            ax.set_ylabel(label or metric_label(env), fontsize=8 if env == "cheetah" else None)
+            ax.set_ylabel(label, fontsize=8 if env == "cheetah" else None)
             if metric == "success":
                 ax.set_ylim(-0.05, 1.05)
             ax.set_xticks(range(1, max(episode_means(runs, "returns").shape[1] for _, runs in members) + 1))
+            ax.set_xlabel("episode of the test run")
             ax.grid(alpha=0.3)
+        for ax in axes[len(metrics):, col]:
+            ax.axis("off")
         axes[0, col].set_title(env)
-        axes[len(metrics) - 1 if env == "cheetah" else 1, col].set_xlabel("episode of the test run")
     figure_legend(fig, axes[0])
     fig.suptitle("Final adaptation test: mean over tasks and runs, error bars = std over seeds")
     save(fig, path)
@@ -324,7 +334,8 @@ def plot_tsne(groups, out):
 
 
 def draw_paths(ax, paths, goal, success, colours):
-    """Point robot / ant: the xy path of each episode, the semicircle of goals and the goal disc."""
+    """Point robot / ant: the xy path of each episode, the semicircle of goals and the goal disc; the title
+    gives each episode's success and its distance to the goal at the end."""
     theta = np.linspace(0, np.pi, 100)
     ax.plot(np.cos(theta), np.sin(theta), color="0.6", linestyle=":", label="goal semicircle")
     ax.add_patch(plt.Circle(goal, GOAL_RADIUS, color="tab:green", alpha=0.3, label="goal disc"))
@@ -334,7 +345,9 @@ def draw_paths(ax, paths, goal, success, colours):
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x"), ax.set_ylabel("y")
     angle = np.degrees(np.arctan2(goal[1], goal[0]))
-    ax.set_title(f"goal angle {angle:.0f}°\nsuccess per ep: " + " ".join(f"{s:.2g}" for s in success), fontsize=9)
+    distance = np.linalg.norm(paths[:, -1, :2] - goal, axis=-1)
+    ax.set_title(f"goal angle {angle:.0f}°, per ep: success " + " ".join(f"{s:.2g}" for s in success)
+                 + "\nfinal distance " + " ".join(f"{d:.2f}" for d in distance), fontsize=8)
 
 
 def draw_velocity(ax, paths, target, error, colours):
@@ -382,6 +395,36 @@ def plot_behaviour(groups, out, num_tasks=3):
         save(fig, out / f"behaviour_{env}_{algo}_{memory}{setting_slug(setting)}.png")
 
 
+def plot_goal_paths(groups, out):
+    """The paper's Fig. 9-10: for one test goal (the median goal angle), the paths of the test episodes of
+    every group of an env side by side, one row per algorithm (lowest seed, run 0)."""
+    for env in sorted({key[0] for key in groups} - {"cheetah"}):
+        members = [(key, runs) for key, runs in groups.items() if key[0] == env]
+        tasks = members[0][1][0]["adaptation"]["tasks"]
+        task = np.argsort(task_parameter(tasks, env)[0])[len(tasks) // 2]
+        algos = sorted({key[1] for key, _ in members})
+        columns = max(sum(key[1] == algo for key, _ in members) for algo in algos)
+        fig, axes = plt.subplots(len(algos), columns, figsize=(4 * columns, 4 * len(algos)), squeeze=False,
+                                 layout="constrained")
+        for row, algo in enumerate(algos):
+            panels = [(key, runs) for key, runs in members if key[1] == algo]
+            for col, ax in enumerate(axes[row]):
+                if col >= len(panels):
+                    ax.axis("off")
+                    continue
+                key, runs = panels[col]
+                adaptation = runs[0]["adaptation"]
+                paths = adaptation["positions"][task, 0]
+                colours = plt.cm.plasma(np.linspace(0, 0.85, len(paths)))
+                draw_paths(ax, paths, tasks[task, :2], adaptation["success"][task, 0], colours)
+                ax.set_title(f"{group_label(key, 45)} (seed {runs[0]['seed']})\n{ax.get_title()}", fontsize=8)
+                ax.grid(alpha=0.3)
+        first_row = sum(key[1] == algos[0] for key, _ in members)  # the legend goes right of its last panel
+        axes[0, first_row - 1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1))
+        fig.suptitle(f"{env}: the test episodes of one test goal, per algorithm and memory", fontsize=10)
+        save(fig, out / f"paths_{env}.png")
+
+
 # ----------------------------------------------------------------------------- summary table
 def write_summary(groups, path):
     lines = ["# Final adaptation test", "",
@@ -394,8 +437,8 @@ def write_summary(groups, path):
     for env in sorted({key[0] for key in groups}):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
         episodes = max(episode_means(runs, "returns").shape[1] for _, runs in members)
-        metrics = ["success"] + (["speed_error"] if env == "cheetah" else []) + ["returns"]
-        names = {"success": "success", "speed_error": "speed error", "returns": "return"}
+        metrics = ["success"] + ([EXTRA_METRICS[env][0]] if env in EXTRA_METRICS else []) + ["returns"]
+        names = {"success": "success", "returns": "return", **{m: name for m, name, _ in EXTRA_METRICS.values()}}
         header = ["env", "algo", "memory", "setting", "seeds"]
         header += [f"{names[metric]} ep {k + 1}" for metric in metrics for k in range(episodes)]
         lines += [f"## {env}", "", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
@@ -413,8 +456,11 @@ def write_summary(groups, path):
 
 
 def per_run_table(env, members, episodes):
-    """Every run's final-test success per episode and its cost (progress.csv's last row)."""
+    """Every run's final-test success (and the env's extra metric) per episode and its cost (progress.csv's
+    last row)."""
+    extra = [EXTRA_METRICS[env][:2]] if env in EXTRA_METRICS else []
     header = ["algo", "memory", "setting", "seed", "test runs"] + [f"success ep {k + 1}" for k in range(episodes)]
+    header += [f"{name} ep {k + 1}" for _, name in extra for k in range(episodes)]
     lines = [f"### {env}: every run", "", "| " + " | ".join(header + ["env steps", "wall s"]) + " |",
              "|" + " --- |" * (len(header) + 2)]
     for (_, algo, memory, setting), runs in members:
@@ -422,6 +468,9 @@ def per_run_table(env, members, episodes):
             success = run["adaptation"]["success"].mean(axis=(0, 1))
             cells = [algo, memory, setting or "default", str(run["seed"]), str(run["adaptation"]["success"].shape[1])]
             cells += [f"{success[k]:.3f}" if k < len(success) else "–" for k in range(episodes)]
+            for metric, _ in extra:
+                values = run["adaptation"][metric].mean(axis=(0, 1))
+                cells += [f"{values[k]:.3f}" if k < len(values) else "–" for k in range(episodes)]
             lines.append("| " + " | ".join(cells + [f"{run['env_steps']:,.0f}", f"{run['wall_time_s']:.0f}"]) + " |")
     total = sum(run["wall_time_s"] for _, runs in members for run in runs)
     count = sum(len(runs) for _, runs in members)
@@ -541,12 +590,13 @@ def main(argv=None):
         if len(set(seeds_)) < len(seeds_):
             log(f"  note: {key[0]} / {group_label(key)} has a seed more than once; each run counts")
 
-    for stale in [*args.out.glob("behaviour_*.png"), *args.out.glob("tsne_*.png")]:
+    for stale in [*args.out.glob("behaviour_*.png"), *args.out.glob("tsne_*.png"), *args.out.glob("paths_*.png")]:
         stale.unlink()  # this run's groups decide which of these exist; the other outputs are overwritten
     plot_training_curves(groups, args.out / "training_curves.png")
     plot_adaptation(groups, args.out / "adaptation.png")
     plot_tsne(groups, args.out)
     plot_behaviour(groups, args.out)
+    plot_goal_paths(groups, args.out)
     write_summary(groups, args.out / "summary.md")
     return 0
 

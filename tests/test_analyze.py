@@ -73,17 +73,19 @@ def make_run(root, env, algo, memory, seed, success, returns, eval_rows=3, progr
 
 
 def build_runs(root):
-    """2 seeds of point/pearl/long (success 0.2 and 0.4), point/varibad/short, one cheetah run."""
+    """2 seeds of point/pearl/long (success 0.2 and 0.4), point/varibad/short, one cheetah and one ant run."""
     make_run(root, "point", "pearl", "long", 0, success=0.2, returns=[1, 2, 3, 4, 5])
     make_run(root, "point", "pearl", "long", 1, success=0.4, returns=[3, 4, 5, 6, 7], eval_rows=2)  # fewer eval rows
     make_run(root / "nested", "point", "varibad", "short", 0, success=0.5, returns=[10, 20, 30, 40, 50])
     make_run(root, "cheetah", "pearl", "long", 0, success=0.75, returns=[-100, -90, -80, -70, -60])
+    make_run(root, "ant", "varibad", "long", 0, success=0.25, returns=[-200, -150, -100, -50, -25])
     return root
 
 
 FIGURES = ["training_curves.png", "adaptation.png", "tsne_point_pearl.png", "tsne_point_varibad.png",
            "tsne_cheetah_pearl.png", "behaviour_point_pearl_long.png", "behaviour_point_varibad_short.png",
-           "behaviour_cheetah_pearl_long.png"]
+           "behaviour_cheetah_pearl_long.png", "tsne_ant_varibad.png", "behaviour_ant_varibad_long.png",
+           "paths_point.png", "paths_ant.png"]
 
 
 @pytest.fixture(scope="module")
@@ -120,10 +122,13 @@ def test_summary_holds_the_planted_numbers(output):
     cheetah = rows[("cheetah", "pearl", "long", "default")]
     assert cheetah.count("0.75 ± 0.00") == 5 and cheetah.count("0.25 ± 0.00") == 5 and "-100.00 ± 0.00" in cheetah
     assert "speed error ep 1" in text and "success ep 5" in text and "return ep 5" in text
-    assert text.index("| cheetah |") < text.index("| point | pearl") < text.index("| point | varibad")
+    assert text.index("| ant |") < text.index("| cheetah |") < text.index("| point | pearl") < text.index("| point | varibad")
+    # The ant's distance to the goal at the end of each episode, from the planted paths: 0.6 - 0.15 (k - 1).
+    ant = rows[("ant", "varibad", "long", "default")]
+    assert "final distance ep 1" in text and "0.60 ± 0.00 | 0.45 ± 0.00 | 0.30 ± 0.00 | 0.15 ± 0.00 | 0.00 ± 0.00" in ant
     # Valid markdown tables: every row of a table has as many cells as its header.
     tables = [block for block in text.split("\n\n") if block.startswith("|")]
-    assert len(tables) == 4  # per env: mean ± std over seeds, then every run
+    assert len(tables) == 6  # per env: mean ± std over seeds, then every run
     for table in tables:
         assert len({len(line.strip("|").split("|")) for line in table.splitlines()}) == 1, table
 
@@ -137,6 +142,9 @@ def test_summary_lists_every_run_with_its_cost(output):
     assert rows[1] == "| pearl | long | default | 1 | 5 | 0.400 | 0.400 | 0.400 | 0.400 | 0.400 | 4,000 | 4 |"
     assert rows[2].startswith("| varibad | short | default | 0 | 5 | 0.500 |") and rows[2].endswith("| 6,000 | 8 |")
     assert "3 runs, 20 s of training wall time in all" in point  # 7.5 + 4.5 + 7.5 = 19.5
+    ant = text[text.index("### ant: every run"):]
+    assert "| final distance ep 1 |" in ant
+    assert "| varibad | long | default | 0 | 5 | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 0.600 | 0.450 | 0.300 | 0.150 | 0.000 |" in ant
 
 
 def test_ablations_are_grouped_apart_and_named(tmp_path):
