@@ -276,7 +276,15 @@ def plot_adaptation(groups, path):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
         metrics = [("returns", "return"), ("success", metric_label(env))]
         metrics += [EXTRA_METRICS[env][::2]] if env in EXTRA_METRICS else []
+        # VariBAD trains on rollouts of `episodes_per_task` episodes; test episodes past them are beyond
+        # anything its belief was trained on, so the trained horizon is shaded.
+        num_episodes = max(episode_means(runs, "returns").shape[1] for _, runs in members)
+        horizons = sorted({run["config"]["episodes_per_task"] for key, runs in members if key[1] == "varibad"
+                           for run in runs if run["config"].get("episodes_per_task", num_episodes) < num_episodes})
         for ax, (metric, label) in zip(axes[:, col], metrics):
+            for horizon in horizons:
+                ax.axvspan(0.5, horizon + 0.5, color="0.9", zorder=0,
+                           label=f"VariBAD's trained horizon ({horizon} episodes)")
             for i, (key, runs) in enumerate(members):
                 per_seed = episode_means(runs, metric)
                 episodes = np.arange(1, per_seed.shape[1] + 1) + 0.08 * (i - (len(members) - 1) / 2)  # dodge
@@ -285,7 +293,7 @@ def plot_adaptation(groups, path):
             ax.set_ylabel(label, fontsize=8 if env == "cheetah" else None)
             if metric == "success":
                 ax.set_ylim(-0.05, 1.05)
-            ax.set_xticks(range(1, max(episode_means(runs, "returns").shape[1] for _, runs in members) + 1))
+            ax.set_xticks(range(1, num_episodes + 1))
             ax.set_xlabel("episode of the test run")
             ax.grid(alpha=0.3)
         for ax in axes[len(metrics):, col]:

@@ -326,3 +326,15 @@ def test_groups_are_named_by_their_departure_from_the_most_common_setting(tmp_pa
     assert "| 0, 1, 2 |" in rows[("point", "varibad", "long", "default")]
     assert "| 3 |" in rows[("point", "varibad", "long", "kl_weight=0.1")]
     assert len(rows) == 3  # the header and the two groups
+
+
+@pytest.mark.parametrize("trained_episodes, shaded", [(2, True), (5, False)])
+def test_adaptation_shades_varibads_trained_horizon(tmp_path, monkeypatch, trained_episodes, shaded):
+    """Test episodes past VariBAD's training rollouts are shaded apart; none when it trained on all 5."""
+    make_run(tmp_path, "cheetah", "varibad", "long", 0, success=0.5, returns=[1] * 5, episodes_per_task=trained_episodes)
+    make_run(tmp_path, "cheetah", "pearl", "long", 0, success=0.5, returns=[1] * 5)
+    figures = []
+    monkeypatch.setattr(analyze, "save", lambda fig, path: figures.append(fig))
+    analyze.plot_adaptation(analyze.group_runs(analyze.load_runs(tmp_path)[0]), tmp_path / "adaptation.png")
+    labels = {patch.get_label() for ax in figures[0].axes for patch in ax.patches}
+    assert ("VariBAD's trained horizon (2 episodes)" in labels) == shaded
