@@ -8,7 +8,7 @@ seeds by env, algo, memory and every other config value in which runs of the sam
 (except the seed and bookkeeping such as --out or --threads), so that an ablation is never pooled with
 the default as if it were another seed; each group is named by those values. Writes into --out:
   training_curves.png               eval return and success against env steps (mean and std over seeds)
-  adaptation.png                    return, success (and the cheetah's speed error) per test episode
+  adaptation.png                    return, success (and the cheetah's speed error, the ant's final distance) per test episode
   tsne_<env>_<algo>.png             t-SNE of the final latents, one panel per group
   behaviour_<env>_<algo>_<group>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
   paths_<env>.png                   point, ant: every group's paths for one test goal (the paper's Fig. 9-10)
@@ -412,8 +412,8 @@ def plot_goal_paths(groups, out):
         task = np.argsort(task_parameter(tasks, env)[0])[len(tasks) // 2]
         algos = sorted({key[1] for key, _ in members})
         columns = max(sum(key[1] == algo for key, _ in members) for algo in algos)
-        fig, axes = plt.subplots(len(algos), columns, figsize=(4 * columns, 4 * len(algos)), squeeze=False,
-                                 layout="constrained")
+        fig, axes = plt.subplots(len(algos), columns, figsize=(3 * columns, 3.3 * len(algos)), squeeze=False,
+                                 layout="constrained")  # small panels: the tuning store has one per setting
         for row, algo in enumerate(algos):
             panels = [(key, runs) for key, runs in members if key[1] == algo]
             for col, ax in enumerate(axes[row]):
