@@ -7,7 +7,8 @@
 
 Every env carries the same task set in every process (drawn from TASK_SEED), ends episodes by
 `truncated=True` after `max_episode_steps` steps, never sets `terminated`, and reports
-`info["success"]`, `info["position"]` (agent xy) and, for the sparse tasks, `info["dense_reward"]`.
+`info["success"]`, `info["position"]` (agent xy) and, for the sparse tasks, `info["dense_reward"]`
+(the ant: `info["distance"]` to the goal).
 The envs are returned bare (no gymnasium wrappers), so these attributes are reachable directly.
 The envs also own the evaluation protocol's env side (SPEC section 6): `derive_seed` gives every env
 its own random stream, `make_test_envs` builds the test-env set, and `env.episode_metrics` turns the
@@ -195,6 +196,9 @@ class SparseHalfCheetahVelEnv(TaskMixin, HalfCheetahEnv):
 class AntSemiCircleEnv(TaskMixin, AntEnv):
     """Ant-v5 walking to a goal on the semicircle: r = -||xy - g||_1 - 0.1||a||^2 (BOReL's ant-semicircle)."""
 
+    step_metric_keys = ("success", "distance")
+    episode_metric_keys = ("success", "final_distance")  # how close the walk ends (standing still: 1)
+
     def __init__(self):
         AntEnv.__init__(
             self,
@@ -218,9 +222,14 @@ class AntSemiCircleEnv(TaskMixin, AntEnv):
         xy = self.data.qpos[:2].copy()  # free-joint position of the torso
         offset = xy - self._task
         reward = -float(np.abs(offset).sum()) - 0.1 * float(action @ action)
-        info = {"success": math.hypot(*offset) <= GOAL_RADIUS, "position": xy}
+        distance = math.hypot(*offset)
+        info = {"success": distance <= GOAL_RADIUS, "distance": distance, "position": xy}
         obs = self._get_obs().astype(np.float32)
         return obs, reward, False, self.tick(), info
+
+    def episode_metrics(self, steps):
+        """success as for the point robot, and `final_distance`: the distance to the goal at the last step."""
+        return {**super().episode_metrics(steps), "final_distance": np.asarray(steps["distance"])[..., -1]}
 
 
 def make_test_envs(name, seed, purpose, runs):

@@ -408,7 +408,7 @@ def final_test(agent, args, path):
     """The final adaptation test (SPEC section 6), saved compressed to `path`."""
     result = evaluate(agent, args, "test", args.final_runs)
     np.savez_compressed(path, **result)
-    for key in ("returns", "success", "speed_error"):
+    for key in ("returns", "success", "speed_error", "final_distance"):
         if key in result:
             print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
     print(f"wrote {path}")

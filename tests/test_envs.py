@@ -539,6 +539,19 @@ def test_episode_metrics_point_and_ant_success_is_reaching_the_goal():
     assert env.episode_metric_keys == ("success",)
 
 
+def test_episode_metrics_ant_final_distance_is_the_last_steps(env_cache):
+    env = env_cache["ant"]
+    steps = {"success": np.array([[0, 1, 0], [0, 0, 0]], bool), "distance": np.array([[0.9, 0.1, 0.3], [1.0, 0.8, 0.6]])}
+    metrics = env.episode_metrics(steps)
+    np.testing.assert_array_equal(metrics["success"], [1.0, 0.0])
+    np.testing.assert_allclose(metrics["final_distance"], [0.3, 0.6])
+    assert env.episode_metric_keys == ("success", "final_distance")
+    env.set_task(np.array([0.0, 1.0]))
+    env.reset(seed=0)
+    info = env.step(np.zeros(8, np.float32))[4]
+    assert info["distance"] == pytest.approx(np.linalg.norm(info["position"] - [0.0, 1.0]))
+
+
 def test_episode_metrics_cheetah_band_held_over_the_second_half():
     env = envs.make_env("cheetah")
     errors = np.array([[5.0, 5.0, 0.4, 0.6],     # second half mean 0.5: band held (edge inclusive)

@@ -168,6 +168,13 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
         assert all(math.isfinite(float(row["eval_speed_error_ep5"])) for row in rows)
     else:
         assert "speed_error" not in result.files and "eval_speed_error_ep1" not in rows[0]
+    if env == "ant":  # the distance at the last step, in the npz and in the periodic evaluation's columns
+        goals = result["tasks"][:, None, None, :]
+        np.testing.assert_allclose(result["final_distance"],
+                                   np.linalg.norm(result["positions"][..., -1, :] - goals, axis=-1), rtol=1e-6)
+        assert all(math.isfinite(float(row["eval_final_distance_ep5"])) for row in rows)
+    else:
+        assert "final_distance" not in result.files and "eval_final_distance_ep1" not in rows[0]
     checkpoint = torch.load(run_dir / "model.pt", weights_only=False)
     assert checkpoint["model"]["actor.net.0.weight"].shape[1] == OBS_DIM[env] + 2 * latent
 
