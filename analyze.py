@@ -7,7 +7,7 @@ Finds every run folder under RUNS_DIR (a directory holding config.json) and grou
 seeds by env, algo, memory and every other config value in which runs of the same env and algo differ
 (except the seed and bookkeeping such as --out or --threads), so that an ablation is never pooled with
 the default as if it were another seed; each group is named by those values. Writes into --out:
-  training_curves.png               eval return and success against env steps (mean and std over seeds)
+  training_curves.png               eval return, success (and the extra metric where logged) against env steps, mean and std over seeds
   adaptation.png                    return, success (and the cheetah's speed error, the ant's final distance) per test episode
   tsne_<env>_<algo>.png             t-SNE of the final latents, one panel per group
   behaviour_<env>_<algo>_<group>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
@@ -109,20 +109,25 @@ def save(fig, path):
 
 # ----------------------------------------------------------------------------- reading run folders
 def read_eval_rows(rows):
-    """Evaluation rows of progress.csv as arrays: steps [n], returns [n, episodes], success [n, episodes]."""
+    """Evaluation rows of progress.csv as arrays: steps [n], and [n, episodes] for every metric it logs:
+    returns, success and the env's extra one (the cheetah's speed_error, the ant's final_distance)."""
     episodes = sum(1 for column in rows[0] if column and column.startswith("eval_return_ep"))
-    steps, returns, success = [], [], []
+    columns = {"returns": "return", "success": "success"}
+    columns.update({c[5:-4]: c[5:-4] for c in rows[0] if c and c.startswith("eval_") and c.endswith("_ep1")
+                    and c[5:-4] not in ("return", "success")})
+    steps, values = [], {key: [] for key in columns}
     for row in rows:
         try:  # non-eval rows have empty cells; a half-written last line has missing ones
-            ret = [float(row[f"eval_return_ep{k + 1}"]) for k in range(episodes)]
-            suc = [float(row[f"eval_success_ep{k + 1}"]) for k in range(episodes)]
+            row_values = {key: [float(row[f"eval_{name}_ep{k + 1}"]) for k in range(episodes)]
+                          for key, name in columns.items()}
             step = float(row["env_steps"])
         except (KeyError, TypeError, ValueError):
             continue
-        steps.append(step), returns.append(ret), success.append(suc)
+        steps.append(step)
+        for key, value in row_values.items():
+            values[key].append(value)
     shape = (len(steps), episodes)
-    return {"steps": np.array(steps), "returns": np.array(returns).reshape(shape),
-            "success": np.array(success).reshape(shape)}
+    return {"steps": np.array(steps), **{key: np.array(value).reshape(shape) for key, value in values.items()}}
 
 
 def load_run(folder):
@@ -236,30 +241,46 @@ def mean_over_seeds(curves):
 
 # ----------------------------------------------------------------------------- figures
 def plot_training_curves(groups, path):
+    """Eval return and success against env steps, and a third row with the env's extra metric where the
+    runs logged it (the cheetah's speed error, the ant's final distance: how close the walks end)."""
     envs = sorted({key[0] for key in groups})
-    fig, axes = plt.subplots(2, len(envs), figsize=(4.5 * len(envs), 6.5), squeeze=False, sharex="col",
+    logged = {env: [EXTRA_METRICS[env]] if env in EXTRA_METRICS and any(
+        EXTRA_METRICS[env][0] in run["curve"] for key, runs in groups.items() if key[0] == env for run in runs)
+        else [] for env in envs}
+    rows = 2 + any(logged.values())
+    fig, axes = plt.subplots(rows, len(envs), figsize=(4.5 * len(envs), 3.25 * rows), squeeze=False, sharex="col",
                              layout="constrained")
     for col, env in enumerate(envs):
-        top, bottom = axes[:, col]
+        top, bottom = axes[:2, col]
+        panels = [(top, "returns"), (bottom, "success")] + [(axes[2, col], key) for key, _, _ in logged[env]]
         for key, runs in groups.items():
             curves = [run["curve"] for run in runs if len(run["curve"]["steps"])]
             if key[0] != env or not curves:
                 continue
-            for ax, metric in ((top, "returns"), (bottom, "success")):
-                grid, mean, std = mean_over_seeds([(c["steps"], c[metric].mean(axis=1)) for c in curves])
+            for ax, metric in panels:
+                curves_with = [c for c in curves if metric in c]
+                if not curves_with:  # runs from before the metric was logged
+                    continue
+                grid, mean, std = mean_over_seeds([(c["steps"], c[metric].mean(axis=1)) for c in curves_with])
                 kwargs = dict(style(key, groups), markersize=4, markevery=max(1, len(grid) // 6))
-                ax.plot(grid, mean, label=f"{group_label(key, 75)} ({seeds(len(curves))})", **kwargs)
+                ax.plot(grid, mean, label=f"{group_label(key, 75)} ({seeds(len(curves_with))})", **kwargs)
                 ax.fill_between(grid, mean - std, mean + std, color=kwargs["color"], alpha=0.2, linewidth=0)
         top.set_title(env)
         top.set_ylabel("eval return (mean over episodes)")
         bottom.set_ylabel(f"eval {metric_label(env)}", fontsize=8 if env == "cheetah" else None)
-        bottom.set_xlabel("env steps")
-        bottom.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
         bottom.set_ylim(-0.05, 1.05)
+        for _, _, label in logged[env]:
+            axes[2, col].set_ylabel(f"eval {label}", fontsize=8)
+        last = axes[len(panels) - 1, col]
+        last.set_xlabel("env steps")
+        last.xaxis.set_tick_params(labelbottom=True)  # sharex hides it where the column's last row is blank
+        for ax in axes[len(panels):, col]:
+            ax.axis("off")
         if not top.lines:
             top.text(0.5, 0.5, "no evaluation rows yet", transform=top.transAxes, ha="center")
-        for ax in (top, bottom):
+        for ax, _ in panels:
             ax.grid(alpha=0.3)
+            ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
     figure_legend(fig, axes[0])
     fig.suptitle("Training: periodic evaluation on the test tasks (mean ± std over seeds)")
     save(fig, path)

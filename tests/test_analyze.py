@@ -16,9 +16,11 @@ TASKS, RUNS, EPISODES = 8, 5, 5  # 40 latents per run for the t-SNE
 
 
 def make_run(root, env, algo, memory, seed, success, returns, eval_rows=3, progress=True, adaptation=True,
-             **config):
+             eval_distance=True, **config):
     """A run folder whose final test has success[..., k] == success and returns[..., k] == returns[k]
-    (the cheetah's speed_error == 1 - success); `config` adds config.json fields."""
+    (the cheetah's speed_error == 1 - success); an ant's progress.csv also logs its eval final distance
+    (1 - the eval success) unless eval_distance=False (runs from before it was logged); `config` adds
+    config.json fields."""
     stamp = 1700000000 + seed
     while (root / f"{env}__{algo}__{memory}__s{seed}__{stamp}").exists():
         stamp += 1000
@@ -59,14 +61,16 @@ def make_run(root, env, algo, memory, seed, success, returns, eval_rows=3, progr
     if progress:
         columns = ["iteration", "env_steps", "updates", "wall_time_s", "q_loss"]
         columns += [f"eval_return_ep{k}" for k in range(1, 6)] + [f"eval_success_ep{k}" for k in range(1, 6)]
+        distance = env == "ant" and eval_distance
+        columns += [f"eval_final_distance_ep{k}" for k in range(1, 6)] if distance else []
         lines.append(",".join(columns))
         for it in range(2 * eval_rows):
             cells = [it, 1000 * (it + 1), 50 * (it + 1), 1.5 * it, 0.1]
             if it % 2 == 1:  # every second row is an evaluation row
                 level = min(1.0, (it + 1) / (2 * eval_rows)) * (success if env != "cheetah" else 1.0)
-                cells += [10 * level + k for k in range(5)] + [level] * 5
+                cells += [10 * level + k for k in range(5)] + [level] * 5 + [1 - level] * 5 * distance
             else:
-                cells += [""] * 10
+                cells += [""] * (10 + 5 * distance)
             lines.append(",".join(str(c) for c in cells))
     (folder / "progress.csv").write_text("\n".join(lines) + ("\n" if lines else ""))
     return folder
@@ -131,6 +135,19 @@ def test_summary_holds_the_planted_numbers(output):
     assert len(tables) == 6  # per env: mean ± std over seeds, then every run
     for table in tables:
         assert len({len(line.strip("|").split("|")) for line in table.splitlines()}) == 1, table
+
+
+def test_eval_curves_carry_the_ants_final_distance_where_it_was_logged(tmp_path):
+    logged = analyze.load_run(make_run(tmp_path, "ant", "pearl", "short", 0, success=0.5, returns=[0] * 5))
+    np.testing.assert_allclose(logged["curve"]["final_distance"], 1 - logged["curve"]["success"])
+    np.testing.assert_allclose(logged["curve"]["success"][:, 0], [0.5 / 3, 0.5 * 2 / 3, 0.5])
+    older = analyze.load_run(make_run(tmp_path, "ant", "pearl", "short", 1, success=0.5, returns=[0] * 5,
+                                      eval_distance=False))
+    assert "final_distance" not in older["curve"] and older["curve"]["returns"].shape == (3, 5)
+    out = tmp_path / "figures"
+    out.mkdir()
+    analyze.plot_training_curves(analyze.group_runs([logged, older]), out / "curves.png")  # one run lacks the row
+    assert (out / "curves.png").stat().st_size > 0
 
 
 def test_summary_lists_every_run_with_its_cost(output):
