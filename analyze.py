@@ -157,7 +157,8 @@ def load_run(folder):
     if not_numeric:
         return f"adaptation.npz array {not_numeric[0]} is not numeric ({adaptation[not_numeric[0]].dtype.kind})"
     shape = adaptation["returns"].shape  # [tasks, runs, episodes]
-    expected = {"returns": 3, "success": 3, "latents": 2, "positions": 3, "tasks": 1, "speed_error": 3}
+    expected = {"returns": 3, "success": 3, "latents": 2, "positions": 3, "tasks": 1, "speed_error": 3,
+                "final_distance": 3}
     wrong = [key for key, lead in expected.items() if key in adaptation and (
         adaptation[key].ndim != {"latents": 3, "positions": 5, "tasks": 2}.get(key, 3)
         or adaptation[key].shape[:lead] != shape[:lead])]
@@ -165,7 +166,7 @@ def load_run(folder):
         bad = (wrong or ["returns"])[0]
         return f"adaptation.npz arrays have inconsistent shapes (returns {shape}, {bad} {adaptation[bad].shape})"
 
-    if env == "ant":
+    if env == "ant" and "final_distance" not in adaptation:  # runs from before envs.py stored it
         final_xy = adaptation["positions"][..., -1, :]  # [tasks, runs, episodes, 2]
         adaptation["final_distance"] = np.linalg.norm(final_xy - adaptation["tasks"][:, None, None, :2], axis=-1)
 

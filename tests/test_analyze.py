@@ -150,6 +150,17 @@ def test_eval_curves_carry_the_ants_final_distance_where_it_was_logged(tmp_path)
     assert (out / "curves.png").stat().st_size > 0
 
 
+def test_the_ants_stored_final_distance_is_used_and_older_runs_get_it_from_the_paths(tmp_path):
+    folder = make_run(tmp_path, "ant", "varibad", "long", 0, success=0.5, returns=[0] * 5)
+    from_paths = analyze.load_run(folder)["adaptation"]["final_distance"]
+    with np.load(folder / "adaptation.npz") as data:
+        arrays = dict(data)
+    np.savez_compressed(folder / "adaptation.npz", **arrays, final_distance=np.full_like(from_paths, 0.42))
+    np.testing.assert_array_equal(analyze.load_run(folder)["adaptation"]["final_distance"], 0.42)
+    np.savez_compressed(folder / "adaptation.npz", **arrays, final_distance=np.zeros(3))
+    assert "inconsistent shapes" in analyze.load_run(folder)
+
+
 def test_summary_lists_every_run_with_its_cost(output):
     """The per-run table: each run's success per episode, test runs, env steps and wall time, and the total."""
     text = (output / "summary.md").read_text(encoding="utf-8")
