@@ -14,6 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import varibad  # noqa: E402
 from buffers import MultiTaskBuffer  # noqa: E402
 from envs import ENV_NAMES, make_env  # noqa: E402
+from env_metric_checks import check_env_metrics  # noqa: E402
 
 TINY = ["--iterations", "2", "--rl-updates-per-iter", "3", "--vae-updates-per-iter", "2", "--tasks-per-iter", "10",
         "--meta-batch", "2", "--batch-size", "8", "--vae-batch", "2", "--elbo-terms", "4", "--hidden", "16",
@@ -162,19 +163,7 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
     assert all(np.isfinite(result[key]).all() for key in result.files)
     assert set(np.unique(result["success"])) <= {0.0, 1.0}
-    if env == "cheetah":  # success = band held; the speed error is its own array and its own columns
-        assert result["speed_error"].shape == (tasks, runs, episodes) and (result["speed_error"] >= 0).all()
-        np.testing.assert_array_equal(result["success"], result["speed_error"] <= 0.5)
-        assert all(math.isfinite(float(row["eval_speed_error_ep5"])) for row in rows)
-    else:
-        assert "speed_error" not in result.files and "eval_speed_error_ep1" not in rows[0]
-    if env == "ant":  # the distance at the last step, in the npz and in the periodic evaluation's columns
-        goals = result["tasks"][:, None, None, :]
-        np.testing.assert_allclose(result["final_distance"],
-                                   np.linalg.norm(result["positions"][..., -1, :] - goals, axis=-1), rtol=1e-6)
-        assert all(math.isfinite(float(row["eval_final_distance_ep5"])) for row in rows)
-    else:
-        assert "final_distance" not in result.files and "eval_final_distance_ep1" not in rows[0]
+    check_env_metrics(env, result, rows)
     checkpoint = torch.load(run_dir / "model.pt", weights_only=False)
     assert checkpoint["model"]["actor.net.0.weight"].shape[1] == OBS_DIM[env] + 2 * latent
 

@@ -1,0 +1,22 @@
+"""The env-specific metrics that pearl.py and varibad.py both write (shared by test_pearl and test_varibad)."""
+import math
+
+import numpy as np
+
+
+def check_env_metrics(env, result, rows):
+    """The cheetah's speed error and the ant's final distance: in adaptation.npz and in every periodic
+    evaluation's columns for their env, absent for the others."""
+    if env == "cheetah":  # success = band held; the speed error is its own array and its own columns
+        assert (result["speed_error"].shape == result["success"].shape) and (result["speed_error"] >= 0).all()
+        np.testing.assert_array_equal(result["success"], result["speed_error"] <= 0.5)
+        assert all(math.isfinite(float(row["eval_speed_error_ep5"])) for row in rows)
+    else:
+        assert "speed_error" not in result.files and "eval_speed_error_ep1" not in rows[0]
+    if env == "ant":  # the distance at the last step, in the npz and in the periodic evaluation's columns
+        goals = result["tasks"][:, None, None, :]
+        np.testing.assert_allclose(result["final_distance"],
+                                   np.linalg.norm(result["positions"][..., -1, :] - goals, axis=-1), rtol=1e-6)
+        assert all(math.isfinite(float(row["eval_final_distance_ep5"])) for row in rows)
+    else:
+        assert "final_distance" not in result.files and "eval_final_distance_ep1" not in rows[0]
