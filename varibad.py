@@ -32,14 +32,15 @@ from envs import ENV_NAMES, derive_seed, make_env, make_test_envs
 ENV_DEFAULTS = {
     # point: BOReL's SAC discount 0.9 and entropy weight 0.01 (args_point_robot_sparse.py), chosen on tuning
     # seeds (README, "Tuning runs")
-    "point": dict(iterations=200, gamma=0.9, alpha=0.01, rl_updates_per_iter=250, vae_updates_per_iter=25,
-                  tasks_per_iter=5),
-    "point-dense": dict(iterations=100, gamma=0.99, alpha=0.1, rl_updates_per_iter=250, vae_updates_per_iter=25,
-                        tasks_per_iter=5),
-    "cheetah": dict(iterations=60, gamma=0.99, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25,
-                    tasks_per_iter=3),
-    "ant": dict(iterations=60, gamma=0.99, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25,
-                tasks_per_iter=3),
+    "point": dict(iterations=200, gamma=0.9, alpha=0.01, autotune=False, rl_updates_per_iter=250,
+                  vae_updates_per_iter=25, tasks_per_iter=5, batch_size=128, eval_every=10),
+    "point-dense": dict(iterations=100, gamma=0.99, alpha=0.1, autotune=False, rl_updates_per_iter=250,
+                        vae_updates_per_iter=25, tasks_per_iter=5, batch_size=128, eval_every=10),
+    "cheetah": dict(iterations=60, gamma=0.99, alpha=0.2, autotune=False, rl_updates_per_iter=500,
+                    vae_updates_per_iter=25, tasks_per_iter=3, batch_size=128, eval_every=10),
+    # ant: about 60 CPU-minutes; a learned alpha and many small SAC batches got furthest (README, "The ant")
+    "ant": dict(iterations=280, gamma=0.99, alpha=0.2, autotune=True, rl_updates_per_iter=1000,
+                vae_updates_per_iter=10, tasks_per_iter=3, batch_size=32, eval_every=25),
 }
 EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads")  # what --eval-only takes from the command line
 
@@ -102,7 +103,8 @@ def parse_args(argv=None):
     p.add_argument("--gamma", type=positive_float, help="discount (per-env default)")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
     p.add_argument("--alpha", type=positive_float, help="entropy temperature (per-env default)")
-    p.add_argument("--autotune", action="store_true", help="learn alpha towards entropy -act_dim")
+    p.add_argument("--autotune", action=argparse.BooleanOptionalAction,
+                   help="learn alpha towards entropy -act_dim (per-env default)")
     # The reconstruction term is a mean over decoded steps (as in BOReL). BOReL's point robot uses a KL
     # weight of 0.1; in our early runs the belief collapsed to the prior with it, hence 0.01 (README).
     p.add_argument("--kl-weight", type=float, default=0.01, help="weight of KL(q_t || q_t-1) in the ELBO")
@@ -120,11 +122,11 @@ def parse_args(argv=None):
     p.add_argument("--rl-updates-per-iter", type=positive_int, help="SAC steps per iteration (per-env default)")
     p.add_argument("--vae-updates-per-iter", type=positive_int, help="ELBO steps per iteration (per-env default)")
     p.add_argument("--meta-batch", type=positive_int, default=8, help="tasks per SAC step")
-    p.add_argument("--batch-size", type=positive_int, default=128, help="RL transitions per task")
+    p.add_argument("--batch-size", type=positive_int, help="RL transitions per task (per-env default)")
     p.add_argument("--vae-batch", type=positive_int, default=16, help="rollouts per VAE step")
     p.add_argument("--buffer-capacity", type=positive_int, default=100_000, help="transitions per task (FIFO)")
     # Evaluation
-    p.add_argument("--eval-every", type=positive_int, default=10, help="iterations between periodic evaluations")
+    p.add_argument("--eval-every", type=positive_int, help="iterations between periodic evaluations (per-env default)")
     p.add_argument("--eval-runs", type=positive_int, default=1, help="runs per test task in a periodic evaluation")
     p.add_argument("--eval-episodes", type=positive_int, default=5, help="episodes per test run")
     p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 10, "
