@@ -211,6 +211,18 @@ def test_bad_arguments_exit_with_usage_error(capsys):
     assert "usage" in capsys.readouterr().err
 
 
+def test_per_env_defaults_apply_where_no_flag_is_given():
+    """The ant learns alpha and takes many small SAC batches; the other envs keep a fixed alpha."""
+    resolved = {env: varibad.parse_args(["--env", env])[1] for env in ("point", "cheetah", "ant")}
+    assert [resolved[env].autotune for env in ("point", "cheetah", "ant")] == [False, False, True]
+    assert (resolved["point"].batch_size, resolved["ant"].batch_size) == (128, 32)
+    assert (resolved["point"].eval_every, resolved["ant"].iterations) == (10, 280)
+    _, flagged = varibad.parse_args(["--env", "ant", "--no-autotune", "--batch-size", "64"])
+    assert (flagged.autotune, flagged.batch_size) == (False, 64)
+    _, flagged = varibad.parse_args(["--env", "point", "--autotune"])
+    assert flagged.autotune is True
+
+
 @pytest.mark.parametrize("memory", ["short", "short-all", "long"])
 def test_memory_mode_sets_the_vae_window(tmp_path, memory):
     """Short: the VAE window of a task is its latest rollout (2 episodes x 60 steps); long: all of them."""
