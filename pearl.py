@@ -34,13 +34,14 @@ ENV_DEFAULTS = {
     # point: oyster's sparse-point-robot.json SAC setting (discount 0.9, reward scale 100, kl_lambda 1);
     # the README's tuning section has the runs that chose it.
     "point": dict(iterations=150, gamma=0.9, reward_scale=100.0, alpha=1.0, kl_lambda=1.0,
-                  rl_updates_per_iter=300, tasks_per_iter=5),
+                  rl_updates_per_iter=300, tasks_per_iter=5, eval_every=10),
     "point-dense": dict(iterations=300, gamma=0.99, reward_scale=10.0, alpha=1.0, kl_lambda=0.1,
-                        rl_updates_per_iter=300, tasks_per_iter=5),
+                        rl_updates_per_iter=300, tasks_per_iter=5, eval_every=10),
     "cheetah": dict(iterations=200, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
-                    rl_updates_per_iter=500, tasks_per_iter=5),
-    "ant": dict(iterations=200, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
-                rl_updates_per_iter=500, tasks_per_iter=5),
+                    rl_updates_per_iter=500, tasks_per_iter=5, eval_every=10),
+    # ant: the cheetah's setting for about 60 CPU-minutes (README, "The ant")
+    "ant": dict(iterations=300, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
+                rl_updates_per_iter=500, tasks_per_iter=5, eval_every=25),
 }
 EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads")  # what --eval-only takes from the command line
 
@@ -122,7 +123,7 @@ def parse_args(argv=None):
     p.add_argument("--context-size", type=positive_int, default=64, help="context transitions per task")
     p.add_argument("--buffer-capacity", type=positive_int, default=100_000, help="transitions per task (FIFO)")
     # Evaluation
-    p.add_argument("--eval-every", type=positive_int, default=10, help="iterations between periodic evaluations")
+    p.add_argument("--eval-every", type=positive_int, help="iterations between periodic evaluations (per-env default)")
     p.add_argument("--eval-runs", type=positive_int, default=1, help="runs per test task in a periodic evaluation")
     p.add_argument("--eval-episodes", type=positive_int, default=5, help="episodes per test run")
     p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 10, "

@@ -130,6 +130,16 @@ def test_bad_arguments_exit_with_usage_error(capsys):
     assert "usage" in capsys.readouterr().err
 
 
+def test_per_env_defaults_apply_where_no_flag_is_given():
+    """The ant trains for about 60 CPU-minutes and evaluates less often; a flag overrides any default."""
+    resolved = {env: pearl.parse_args(["--env", env])[1] for env in ("point", "cheetah", "ant")}
+    assert [resolved[env].iterations for env in ("point", "cheetah", "ant")] == [150, 200, 300]
+    assert [resolved[env].eval_every for env in ("point", "cheetah", "ant")] == [10, 10, 25]
+    assert (resolved["point"].gamma, resolved["point"].reward_scale, resolved["ant"].gamma) == (0.9, 100.0, 0.99)
+    _, flagged = pearl.parse_args(["--env", "ant", "--eval-every", "5", "--iterations", "7"])
+    assert (flagged.eval_every, flagged.iterations) == (5, 7)
+
+
 @pytest.mark.parametrize("memory", ["short", "short-all", "long"])
 def test_memory_mode_sets_the_inference_window(tmp_path, memory):
     """Short: the window never holds more than one collection round of a task (2 episodes x 60 steps).
