@@ -11,6 +11,7 @@ training loop.
 
 import argparse
 import csv
+import importlib.metadata  # the MuJoCo version, without importing it here (SPEC section 1)
 import json
 import math
 import sys
@@ -18,7 +19,6 @@ import time
 from pathlib import Path
 
 import gymnasium
-import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -117,7 +117,8 @@ def parse_args(argv=None):
     p.add_argument("--prior-episodes", type=non_negative_int, default=2, help="episodes with z ~ prior per task")
     p.add_argument("--posterior-episodes", type=non_negative_int, default=0, help="episodes with z ~ posterior per task")
     p.add_argument("--rl-episodes", type=non_negative_int, default=2, help="posterior episodes kept out of the context")
-    p.add_argument("--rl-updates-per-iter", type=positive_int, help="gradient steps per iteration (per-env default)")
+    p.add_argument("--rl-updates-per-iter", "--updates-per-iter", type=positive_int,  # the second: SPEC section 4
+                   help="gradient steps per iteration (per-env default)")
     p.add_argument("--meta-batch", type=positive_int, default=8, help="tasks per gradient step")
     p.add_argument("--batch-size", type=positive_int, default=128, help="RL transitions per task")
     p.add_argument("--context-size", type=positive_int, default=64, help="context transitions per task")
@@ -440,7 +441,7 @@ def make_run_dir(parser, args, algo):
 
 def library_versions():
     return {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
-            "mujoco": mujoco.__version__, "python": sys.version.split()[0]}
+            "mujoco": importlib.metadata.version("mujoco"), "python": sys.version.split()[0]}
 
 
 def eval_only(parser, args, algo):

@@ -12,6 +12,7 @@ losses, data collection, evaluation, training loop.
 
 import argparse
 import csv
+import importlib.metadata  # the MuJoCo version, without importing it here (SPEC section 1)
 import json
 import math
 import sys
@@ -19,7 +20,6 @@ import time
 from pathlib import Path
 
 import gymnasium
-import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -473,7 +473,7 @@ def make_run_dir(parser, args, algo):
 
 def library_versions():
     return {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
-            "mujoco": mujoco.__version__, "python": sys.version.split()[0]}
+            "mujoco": importlib.metadata.version("mujoco"), "python": sys.version.split()[0]}
 
 
 def eval_only(parser, args, algo):
