@@ -9,7 +9,7 @@ seeds by env, algo, memory and every other config value in which runs of the sam
 the default as if it were another seed; each group is named by those values. Writes into --out:
   training_curves.png               eval return, success (and the extra metric where logged) against env steps, mean and std over seeds
   adaptation.png                    return, success (and the cheetah's speed error, the ant's final distance) per test episode
-  tsne_<env>_<algo>.png             t-SNE of the final latents, one panel per group
+  tsne_<env>_<algo>.png             t-SNE of the final latents, one panel per group, with its latent order
   behaviour_<env>_<algo>_<group>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
   paths_<env>.png                   point, ant: every group's paths for one test goal (the paper's Fig. 9-10)
   summary.md                        the final test per episode as mean ± std over seeds, and every run
@@ -333,6 +333,26 @@ def task_parameter(tasks, env):
     return tasks[:, 0], "target velocity v*" if env == "cheetah" else "task parameter"
 
 
+def latent_order(latents, tasks, env, neighbours=10):
+    """How well a run's final latents sort its tasks, as a number beside the t-SNE picture: 1 - (mean
+    |task parameter difference| to each latent's `neighbours` nearest latents) / (the same over all pairs),
+    in the latent space the t-SNE embeds (not the t-SNE plane). 1: neighbours share the task; 0: chance."""
+    param, _ = task_parameter(tasks, env)
+    points = latents.reshape(-1, latents.shape[-1])
+    values = np.repeat(param, latents.shape[1])
+    keep = np.isfinite(points).all(axis=1)
+    points, values = points[keep], values[keep]
+    if len(points) <= neighbours:
+        return float("nan")
+    squared_distances = ((points[:, None] - points[None]) ** 2).sum(axis=-1)
+    np.fill_diagonal(squared_distances, np.inf)  # a latent is not its own neighbour
+    nearest = np.argsort(squared_distances, axis=1, kind="stable")[:, :neighbours]
+    differences = np.abs(values[:, None] - values[None])
+    to_neighbours = np.take_along_axis(differences, nearest, axis=1).mean()
+    to_all = differences.sum() / (len(values) * (len(values) - 1))
+    return float(1 - to_neighbours / to_all) if to_all > 0 else float("nan")
+
+
 def plot_tsne(groups, out):
     for env, algo in sorted({key[:2] for key in groups}):
         members = [key for key in groups if key[:2] == (env, algo)]
@@ -347,7 +367,9 @@ def plot_tsne(groups, out):
             keep = np.isfinite(points).all(axis=1)
             points, colours = points[keep], colours[keep]
             title = textwrap.fill(f"{key[2]} memory{' / ' + key[3] if key[3] else ''}", 40)
-            ax.set_title(f"{title}\n(seed {run['seed']}, {tasks.shape[0]} tasks x {latents.shape[1]} runs)", fontsize=8)
+            order = latent_order(latents, tasks, env)
+            ax.set_title(f"{title}\n(seed {run['seed']}, {tasks.shape[0]} tasks x {latents.shape[1]} runs, "
+                         f"latent order {order:.2f})", fontsize=8)
             ax.set_xticks([]), ax.set_yticks([])
             if len(points) < 5:
                 ax.text(0.5, 0.5, f"too few latents for t-SNE ({len(points)})", transform=ax.transAxes, ha="center")
@@ -486,11 +508,12 @@ def write_summary(groups, path):
 
 
 def per_run_table(env, members, episodes):
-    """Every run's final-test success (and the env's extra metric) per episode and its cost (progress.csv's
-    last row)."""
+    """Every run's final-test success (and the env's extra metric) per episode, the latent order of its
+    final latents (see latent_order) and its cost (progress.csv's last row)."""
     extra = [EXTRA_METRICS[env][:2]] if env in EXTRA_METRICS else []
     header = ["algo", "memory", "setting", "seed", "test runs"] + [f"success ep {k + 1}" for k in range(episodes)]
     header += [f"{name} ep {k + 1}" for _, name in extra for k in range(episodes)]
+    header += ["latent order"]
     lines = [f"### {env}: every run", "", "| " + " | ".join(header + ["env steps", "wall s"]) + " |",
              "|" + " --- |" * (len(header) + 2)]
     for (_, algo, memory, setting), runs in members:
@@ -501,6 +524,7 @@ def per_run_table(env, members, episodes):
             for metric, _ in extra:
                 values = run["adaptation"][metric].mean(axis=(0, 1))
                 cells += [f"{values[k]:.3f}" if k < len(values) else "–" for k in range(episodes)]
+            cells.append(f"{latent_order(run['adaptation']['latents'], run['adaptation']['tasks'], env):.3f}")
             lines.append("| " + " | ".join(cells + [f"{run['env_steps']:,.0f}", f"{run['wall_time_s']:.0f}"]) + " |")
     total = sum(run["wall_time_s"] for _, runs in members for run in runs)
     count = sum(len(runs) for _, runs in members)

@@ -167,8 +167,11 @@ def test_summary_lists_every_run_with_its_cost(output):
     point = text[text.index("### point: every run"):]
     rows = [line for line in point.splitlines() if line.startswith("| pearl") or line.startswith("| varibad")]
     # pearl long seed 1: 2 eval rows -> 4 progress rows, last row env_steps 4000 and wall_time_s 4.5
-    assert rows[1] == "| pearl | long | default | 1 | 5 | 0.400 | 0.400 | 0.400 | 0.400 | 0.400 | 4,000 | 4 |"
+    assert rows[1].startswith("| pearl | long | default | 1 | 5 | 0.400 | 0.400 | 0.400 | 0.400 | 0.400 | ")
+    assert rows[1].endswith(" | 4,000 | 4 |")
     assert rows[2].startswith("| varibad | short | default | 0 | 5 | 0.500 |") and rows[2].endswith("| 6,000 | 8 |")
+    # the planted latents encode the task: each run's latent order (the column before the cost) is high
+    assert all(float(row.strip("|").split("|")[-3]) > 0.6 for row in rows), rows
     assert "3 runs, 20 s of training wall time in all" in point  # 7.5 + 4.5 + 7.5 = 19.5
     ant = text[text.index("### ant: every run"):]
     assert "| final distance ep 1 |" in ant
@@ -366,3 +369,24 @@ def test_adaptation_shades_varibads_trained_horizon(tmp_path, monkeypatch, train
     analyze.plot_adaptation(analyze.group_runs(analyze.load_runs(tmp_path)[0]), tmp_path / "adaptation.png")
     labels = {patch.get_label() for ax in figures[0].axes for patch in ax.patches}
     assert ("VariBAD's trained horizon (2 episodes)" in labels) == shaded
+
+
+def test_latent_order_is_one_for_latents_that_sort_the_tasks_and_zero_for_noise():
+    """latent_order: near 1 when each latent's nearest latents share its task, near 0 when latents ignore
+    the task, unchanged by scaling all latents, NaN latents left out."""
+    rng = np.random.default_rng(0)
+    angles = np.linspace(0.1, np.pi - 0.1, 20)
+    tasks = np.stack([np.cos(angles), np.sin(angles)], 1)
+    sorted_latents = np.stack([angles, 0 * angles], 1)[:, None] + 0.01 * rng.standard_normal((20, 10, 2))
+    noise = rng.standard_normal((20, 10, 2))
+    order = analyze.latent_order(sorted_latents, tasks, "ant")
+    assert order > 0.9
+    assert abs(analyze.latent_order(noise, tasks, "ant")) < 0.1
+    assert analyze.latent_order(1000 * sorted_latents, tasks, "ant") == pytest.approx(order)
+    with_gaps = sorted_latents.copy()
+    with_gaps[:, 0] = np.nan  # a run whose latents were not stored
+    assert analyze.latent_order(with_gaps, tasks, "ant") > 0.9
+    assert np.isnan(analyze.latent_order(sorted_latents[:1, :5], tasks[:1], "ant"))  # too few latents
+    cheetah = analyze.latent_order(np.linspace(0, 3, 20)[:, None, None] + 0 * noise[..., :1],
+                                   np.linspace(0, 3, 20)[:, None], "cheetah")
+    assert cheetah > 0.9  # a 1-d task parameter (target velocity) works the same way
