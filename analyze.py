@@ -333,15 +333,21 @@ def task_parameter(tasks, env):
     return tasks[:, 0], "target velocity v*" if env == "cheetah" else "task parameter"
 
 
+def final_latents(latents, tasks, env):
+    """A run's stored final latents [tasks, runs, latent] as points [tasks * runs, latent] with their task's
+    parameter (the colour of the t-SNE), leaving out latents that were not stored (NaN)."""
+    param, label = task_parameter(tasks, env)
+    points = latents.reshape(-1, latents.shape[-1])
+    values = np.repeat(param, latents.shape[1])
+    keep = np.isfinite(points).all(axis=1)
+    return points[keep], values[keep], label
+
+
 def latent_order(latents, tasks, env, neighbours=10):
     """How well a run's final latents sort its tasks, as a number beside the t-SNE picture: 1 - (mean
     |task parameter difference| to each latent's `neighbours` nearest latents) / (the same over all pairs),
     in the latent space the t-SNE embeds (not the t-SNE plane). 1: neighbours share the task; 0: chance."""
-    param, _ = task_parameter(tasks, env)
-    points = latents.reshape(-1, latents.shape[-1])
-    values = np.repeat(param, latents.shape[1])
-    keep = np.isfinite(points).all(axis=1)
-    points, values = points[keep], values[keep]
+    points, values, _ = final_latents(latents, tasks, env)
     if len(points) <= neighbours:
         return float("nan")
     squared_distances = ((points[:, None] - points[None]) ** 2).sum(axis=-1)
@@ -361,11 +367,7 @@ def plot_tsne(groups, out):
         for ax, key in zip(axes[0], members):
             run = groups[key][0]  # the lowest seed
             latents, tasks = run["adaptation"]["latents"], run["adaptation"]["tasks"]
-            param, label = task_parameter(tasks, env)
-            points = latents.reshape(-1, latents.shape[-1])  # [tasks * runs, latent]
-            colours = np.repeat(param, latents.shape[1])
-            keep = np.isfinite(points).all(axis=1)
-            points, colours = points[keep], colours[keep]
+            points, colours, label = final_latents(latents, tasks, env)
             title = textwrap.fill(f"{key[2]} memory{' / ' + key[3] if key[3] else ''}", 40)
             order = latent_order(latents, tasks, env)
             ax.set_title(f"{title}\n(seed {run['seed']}, {tasks.shape[0]} tasks x {latents.shape[1]} runs, "
@@ -379,7 +381,7 @@ def plot_tsne(groups, out):
             with threadpool_limits(1, user_api="openmp"):  # OpenMP threads on busy cores spin: 100x slower
                 embedded = tsne.fit_transform(points)
             scatter = ax.scatter(embedded[:, 0], embedded[:, 1], c=colours, cmap="viridis", s=14,
-                                 vmin=param.min(), vmax=param.max())
+                                 vmin=colours.min(), vmax=colours.max())
             fig.colorbar(scatter, ax=ax, label=label)
         fig.suptitle(f"{env} / {algo}: t-SNE of the latent after the last test episode")
         save(fig, out / f"tsne_{env}_{algo}.png")
