@@ -1,4 +1,4 @@
-"""Figures, a summary table and a study plan from run folders (SPEC section 7).
+"""Figures, a summary table and a study plan from run folders (their format: README, "The results store").
 
     python analyze.py RUNS_DIR [--out figures] [--seeds 0-4]
     python analyze.py plan --env point --algo pearl varibad --memory long short --seeds 0-4 [--results results] [-- FLAGS]
@@ -23,10 +23,12 @@ resolves to with today's defaults), for xargs, GNU parallel or a Slurm array.
 import argparse
 import contextlib
 import csv
+import errno
 import hashlib
 import importlib
 import io
 import json
+import os
 import re
 import shlex
 import sys
@@ -50,16 +52,16 @@ except ImportError:  # envs needs gymnasium and mujoco; the figures do not
     ENV_NAMES, GOAL_RADIUS = ("point", "point-dense", "cheetah", "ant"), 0.2
 
 CHEETAH_DT = 0.05  # HalfCheetah-v5: frame_skip 5 x timestep 0.01 s
-SPEED_BAND = 0.5  # the cheetah's sparse bonus band |v - v*| <= 0.5 (SPEC section 2)
+SPEED_BAND = 0.5  # the cheetah's sparse bonus band |v - v*| <= 0.5 (envs.VELOCITY_BAND)
 ADAPTATION_KEYS = ("returns", "success", "latents", "tasks", "positions")
 # The metric an env adds to success and return: the cheetah stores its speed error; the ant's distance to
-# the goal at the end of an episode is computed from the stored positions (how far it walked, issue 11).
+# the goal at the end of an episode is computed from the stored positions (how far it walked).
 EXTRA_METRICS = {"cheetah": ("speed_error", "speed error", "speed error |v - v*| (2nd half)"),
                  "ant": ("final_distance", "final distance", "distance to the goal at the end")}
 # Config fields that never make two runs different experiments (besides the seed); the evaluation
-# sample sizes are among them because evaluating never changes the training run (SPEC section 6).
-BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "versions", "command_line",
-               "eval_every", "eval_runs", "final_runs"}
+# sample sizes are among them because evaluating never changes the training run (tested).
+BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "resume", "checkpoint_every", "versions",
+               "command_line", "eval_every", "eval_runs", "final_runs"}
 MEMORY_COLOURS = {"long": "tab:blue", "short": "tab:orange", "short-all": "tab:green"}
 ALGO_LINES = {"pearl": "-", "varibad": "--"}
 SETTING_MARKERS = "osD^vP*X"  # one per setting of the same algo and memory
@@ -135,11 +137,17 @@ def load_run(folder):
     try:
         config = json.loads((folder / "config.json").read_text())
         env, algo, memory, seed = (config[key] for key in ("env", "algo", "memory", "seed"))
-        seed = int(seed)
     except (OSError, ValueError, TypeError) as error:
         return f"config.json unreadable ({type(error).__name__})"
     except KeyError as error:
         return f"config.json lacks the key {error}"
+    expected_types = {"env": (str, ENV_NAMES), "algo": (str, ("pearl", "varibad")), "memory": (str, None),
+                      "seed": (int, None), "episodes_per_task": (int, None)}  # the fields analyze.py computes with
+    for key, (kind, allowed) in expected_types.items():
+        value = config.get(key, 1)
+        if type(value) is not kind or (allowed and value not in allowed) or (kind is int and value < 0):
+            expected = f"one of {', '.join(allowed)}" if allowed else ("an integer >= 0" if kind is int else "a string")
+            return f"config.json has {key} = {json.dumps(value)[:40]}, expected {expected}"
 
     if not (folder / "adaptation.npz").is_file():
         return "no adaptation.npz"
@@ -165,6 +173,11 @@ def load_run(folder):
     if len(shape) != 3 or 0 in shape or wrong:
         bad = (wrong or ["returns"])[0]
         return f"adaptation.npz arrays have inconsistent shapes (returns {shape}, {bad} {adaptation[bad].shape})"
+    last_dims = {"positions": (2,), "tasks": (1,) if env == "cheetah" else (2,)}  # xy; v* or the goal's xy
+    odd = [key for key, allowed in last_dims.items() if adaptation[key].shape[-1] not in allowed]
+    if odd or adaptation["latents"].shape[-1] == 0:
+        bad = (odd or ["latents"])[0]
+        return f"adaptation.npz array {bad} has shape {adaptation[bad].shape}, an unexpected last dimension"
 
     if env == "ant" and "final_distance" not in adaptation:  # runs from before envs.py stored it
         final_xy = adaptation["positions"][..., -1, :]  # [tasks, runs, episodes, 2]
@@ -181,6 +194,8 @@ def load_run(folder):
         cost = {key: float(rows[-1][key]) for key in ("env_steps", "wall_time_s")}
     except (KeyError, TypeError, ValueError):
         return "progress.csv lacks a numeric env_steps / wall_time_s in its last row"
+    if not all(np.isfinite(value) and value >= 0 for value in cost.values()):
+        return f"progress.csv's last row has env_steps {cost['env_steps']} and wall_time_s {cost['wall_time_s']}"
     return dict(folder=folder, env=str(env), algo=str(algo), memory=str(memory), seed=seed, config=config,
                 curve=read_eval_rows(rows), adaptation=adaptation, **cost)
 
@@ -535,13 +550,19 @@ def per_run_table(env, members, episodes):
 
 
 # ----------------------------------------------------------------------------- plan
+MAX_SEEDS = 10_000  # a typo such as 0-1000000000 is refused instead of building a list of a billion seeds
+
+
 def parse_seeds(text):
     """ "0-4" or "0,2,5-7" -> [0, 1, 2, 3, 4] / [0, 2, 5, 6, 7]."""
-    seeds_ = []
+    seeds_, count = [], 0
     for part in text.split(","):
         low, _, high = part.partition("-")
         if not low.isdigit() or (high and not high.isdigit()) or (high and int(high) < int(low)):
             raise argparse.ArgumentTypeError(f"seeds must look like 0-4 or 0,2,5-7, got {text!r}")
+        count += int(high or low) - int(low) + 1
+        if count > MAX_SEEDS or int(high or low) >= 2**32:
+            raise argparse.ArgumentTypeError(f"at most {MAX_SEEDS} seeds, each below 2^32, got {text!r}")
         seeds_ += list(range(int(low), int(high or low) + 1))
     return sorted(set(seeds_))
 
@@ -566,49 +587,103 @@ def run_matches(run, expected):
     return all(key not in run["config"] or run["config"][key] == value for key, value in expected.items())
 
 
+# Flags that plan sets itself: after "--" they would send a cell's run elsewhere or train another cell.
+PLAN_OWN_FLAGS = ("--env", "--algo", "--memory", "--seed", "--seeds", "--out", "--results", "--threads",
+                  "--resume", "--eval-only")
+
+
+def threads_per_run(text):
+    """The scripts' own bound on --threads, so that plan never prints a command they reject."""
+    if not text.isdigit() or not 1 <= int(text) <= 256:
+        raise argparse.ArgumentTypeError(f"must be an integer in [1, 256], got {text}")
+    return int(text)
+
+
+def unfinished_runs(out):
+    """Run folders under `out` with a checkpoint.pt but no final test yet, newest checkpoint first."""
+    found = []
+    for checkpoint in sorted(out.rglob("checkpoint.pt"), key=lambda path: -path.stat().st_mtime):
+        folder = checkpoint.parent
+        if (folder / "adaptation.npz").exists():
+            continue
+        with contextlib.suppress(OSError, ValueError):
+            config = json.loads((folder / "config.json").read_text())
+            cell = ("env", "algo", "memory", "seed")
+            if isinstance(config, dict) and all(key in config for key in cell):
+                found.append(dict(folder=folder, config=config, **{key: config[key] for key in cell}))
+    return found
+
+
 def plan(argv):
     parser = argparse.ArgumentParser(prog="analyze.py plan", description="Print one command per study cell "
-                                     "(seed x env x algo x memory) that has no finished run under --results.")
+                                     "(seed x env x algo x memory) that has no finished run under --results: "
+                                     "--resume RUN_DIR where a run of the cell has a checkpoint, else a new run.")
     parser.add_argument("--env", nargs="+", required=True, choices=ENV_NAMES, help="envs of the study")
     parser.add_argument("--algo", nargs="+", required=True, choices=("pearl", "varibad"), help="algorithms")
     parser.add_argument("--memory", nargs="+", required=True,
                         help="memory modes: long short short-all, or a mode added to buffers.MEMORY_MODES")
     parser.add_argument("--seeds", type=parse_seeds, required=True, help="e.g. 0-4 or 0,2,5-7")
     parser.add_argument("--results", type=Path, default=Path("results"), help="the results store (default: results)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1: runs in parallel)")
+    parser.add_argument("--out", type=Path, help="where new runs go and unfinished ones are looked for "
+                        "(default: --results); a run finished there counts as done too")
+    parser.add_argument("--threads", type=threads_per_run, default=1, help="torch threads per run, 1-256 "
+                        "(default 1: runs in parallel)")
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
     args = parser.parse_args(argv[:len(argv) - len(extra) - (1 if "--" in argv else 0)])
-    if args.results.exists() and not args.results.is_dir():
-        parser.error(f"--results {args.results} is not a directory")
+    own = [flag for flag in extra if flag.split("=")[0] in PLAN_OWN_FLAGS]
+    if own:
+        parser.error(f"{', '.join(own)} after -- : give plan's own --env --algo --memory --seeds --out --threads "
+                     "before the --; after it go only the settings of the study")
+    args.out = args.out or args.results
+    for flag, folder in (("--results", args.results), ("--out", args.out)):
+        if folder.exists() and not folder.is_dir():
+            parser.error(f"{flag} {folder} is not a directory")
     expected = {(env, algo, memory): resolved_config(parser, algo, env, memory, extra)
                 for env in args.env for algo in args.algo for memory in args.memory}
-    done = set()
-    if args.results.is_dir():
-        for run in load_runs(args.results)[0]:
+    done, resumable = set(), {}
+    for folder in {args.results, args.out}:
+        if folder.is_dir():
+            for run in load_runs(folder)[0]:
+                cell = (run["env"], run["algo"], run["memory"])
+                if cell in expected and run_matches(run, expected[cell]):
+                    done.add((*cell, run["seed"]))
+    if args.out.is_dir():
+        for run in unfinished_runs(args.out):
             cell = (run["env"], run["algo"], run["memory"])
             if cell in expected and run_matches(run, expected[cell]):
-                done.add((*cell, run["seed"]))
+                resumable.setdefault((*cell, run["seed"]), run["folder"])
     for seed in args.seeds:  # seed-major: a study cut short still has every cell's first seeds
         for env in args.env:
             for algo in args.algo:
                 for memory in args.memory:
-                    if (env, algo, memory, seed) not in done:
-                        command = ["python", f"{algo}.py", "--env", env, "--memory", memory, "--seed", str(seed),
-                                   "--threads", str(args.threads), "--out", str(args.results)]
-                        print(shlex.join(command + extra))
+                    cell = (env, algo, memory, seed)
+                    if cell in done:
+                        continue
+                    if cell in resumable:
+                        print(shlex.join(["python", f"{algo}.py", "--resume", str(resumable[cell]),
+                                          "--threads", str(args.threads)]))
+                        continue
+                    command = ["python", f"{algo}.py", "--env", env, "--memory", memory, "--seed", str(seed),
+                               "--threads", str(args.threads), "--out", str(args.out)]
+                    print(shlex.join(command + extra))
     return 0
 
 
 # ----------------------------------------------------------------------------- main
-def checked_out_dir(parser, out):
-    """Create --out (or reject it) before any run is read: not a file, not a dangling link, writable."""
-    if out.is_symlink() and not out.exists():
-        parser.error(f"--out {out} is a dangling symlink")
-    if out.exists() and not out.is_dir():
-        parser.error(f"--out {out} exists and is not a directory")
+def checked_out_dir(parser, out, create=True):
+    """Reject --out before any run is read (a file, a dangling link, a name the OS refuses, a folder that
+    cannot be written); create it only once there is something to write."""
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=out).close()
+        if out.is_symlink() and not out.exists():
+            parser.error(f"--out {out} is a dangling symlink")
+        if out.exists() and not out.is_dir():
+            parser.error(f"--out {out} exists and is not a directory")
+        existing = next(folder for folder in (out, *out.parents) if folder.exists())
+        if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+            raise PermissionError(errno.EACCES, "Permission denied")
+        if create:
+            out.mkdir(parents=True, exist_ok=True)
+            tempfile.TemporaryFile(dir=out).close()
     except OSError as error:
         parser.error(f"--out {out} is not writable ({error.strerror or type(error).__name__})")
     return out
@@ -630,14 +705,18 @@ def main(argv=None):
         parser.error(f"RUNS_DIR {args.runs_dir} is not a directory")
     if not any(args.runs_dir.rglob("config.json")):
         parser.error(f"no run folders (directories with config.json) under {args.runs_dir}")
-    checked_out_dir(parser, args.out)
+    checked_out_dir(parser, args.out, create=False)
 
-    runs, skipped = load_runs(args.runs_dir, args.seeds)
+    runs, skipped = load_runs(args.runs_dir)
     for folder, reason in skipped:
         log(f"skipping {folder}: {reason}")
+    complete = len(runs)
+    runs = [run for run in runs if args.seeds is None or run["seed"] in args.seeds]
     if not runs:
-        parser.error(f"none of the {len(runs) + len(skipped)} run folder(s) under {args.runs_dir} is complete"
-                     f"{' for seeds ' + str(args.seeds) if args.seeds else ''} (see above)")
+        parser.error(f"none of the {complete + len(skipped)} run folder(s) under {args.runs_dir} is complete" +
+                     (f" and has a seed in {args.seeds[0]}-{args.seeds[-1]} ({complete} complete)" if args.seeds else
+                      " (see above)"))
+    checked_out_dir(parser, args.out)
     groups = group_runs(runs)
     log(f"found {len(runs)} runs in {len(groups)} groups")
     for key, members in groups.items():

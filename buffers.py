@@ -1,4 +1,4 @@
-"""MultiTaskBuffer: one replay buffer per task, with a long or a short memory (SPEC section 3).
+"""MultiTaskBuffer: one replay buffer per task, with a long or a short memory.
 
     buf = MultiTaskBuffer(num_tasks=80, memory="short")
     buf.start_collection(task)                    # right before new data for `task` is collected
@@ -75,11 +75,15 @@ class TaskStorage:
             got = {key: value.shape[1:] for key, value in traj.items()}
             if expected != got:
                 raise ValueError(f"trajectory keys/shapes {got} do not match this task's {expected}")
+            for key, value in traj.items():  # e.g. float rewards into an int array would be truncated
+                if not np.can_cast(value.dtype, self.arrays[key].dtype, casting="same_kind"):
+                    raise ValueError(f"trajectory array {key!r} has dtype {value.dtype}, but this task stores "
+                                     f"{self.arrays[key].dtype} (fixed by its first trajectory)")
         return traj, length
 
     def grow(self, needed):
         """Double the arrays (up to capacity) until `needed` transitions fit; only before the ring wraps."""
-        allocated = len(next(iter(self.arrays.values())))
+        allocated = self.allocated
         if needed <= allocated or allocated == self.capacity:
             return
         new_size = allocated
@@ -96,7 +100,7 @@ class TaskStorage:
             first_size = min(self.capacity, max(1024, length))
             self.arrays = {k: np.zeros((first_size,) + v.shape[1:], v.dtype) for k, v in traj.items()}
         self.grow(self.num_added + length)
-        allocated = len(next(iter(self.arrays.values())))
+        allocated = self.allocated
         start = self.num_added % allocated
         for key, value in traj.items():
             if start + length <= allocated:  # the usual case: one contiguous slice of the ring
@@ -144,12 +148,38 @@ class TaskStorage:
         return lengths[0]
 
     def gather(self, absolute_indices):
-        slots = absolute_indices % len(next(iter(self.arrays.values())))
+        slots = absolute_indices % self.allocated
         return {key: array.take(slots, axis=0) for key, array in self.arrays.items()}
+
+    METADATA = ("traj_start", "traj_length", "traj_round", "traj_for_inference")
+
+    def state_dict(self, prefix):
+        """Everything this task holds as flat numpy arrays (for a checkpoint): the counters, the trajectory
+        metadata and the used part of the ring arrays with their allocated length."""
+        state = {prefix + "counters": np.array([self.num_added, self.round, self.num_traj, self.allocated])}
+        state.update({prefix + name: getattr(self, name)[:self.num_traj] for name in self.METADATA})
+        for key, array in (self.arrays or {}).items():
+            state[prefix + "data/" + key] = array[:min(self.num_added, self.allocated)]
+        return state
+
+    def load_state_dict(self, state, prefix):
+        self.num_added, self.round, self.num_traj, allocated = (int(x) for x in state[prefix + "counters"])
+        for name in self.METADATA:
+            setattr(self, name, np.resize(state[prefix + name], max(16, self.num_traj)))
+        data = {key[len(prefix + "data/"):]: value for key, value in state.items() if key.startswith(prefix + "data/")}
+        self.arrays = None
+        if data:  # the same allocated length as before, so every transition keeps its ring slot
+            self.arrays = {key: np.zeros((allocated,) + value.shape[1:], value.dtype) for key, value in data.items()}
+            for key, value in data.items():
+                self.arrays[key][:len(value)] = value
+
+    @property
+    def allocated(self):
+        return 0 if self.arrays is None else len(next(iter(self.arrays.values())))
 
 
 class MultiTaskBuffer:
-    """Per-task replay storage (SPEC section 3); `capacity` is in transitions per task, FIFO."""
+    """Per-task replay storage; `capacity` is in transitions per task, FIFO."""
 
     def __init__(self, num_tasks, memory="long", capacity=100_000):
         if memory not in MEMORY_MODES:
@@ -215,9 +245,25 @@ class MultiTaskBuffer:
         if len(trajs) == 0:
             return
         index = storage.traj_start[trajs][:, None] + np.arange(storage.common_length(trajs, task))
-        slots = index % len(next(iter(storage.arrays.values())))
+        slots = index % storage.allocated
         for key, value in function(storage.gather(index)).items():
             storage.arrays[key][slots] = value
+
+    def state_dict(self):
+        """The whole buffer as a flat dict of numpy arrays; load_state_dict(state_dict()) restores it exactly,
+        so a resumed run draws the same batches as one left alone."""
+        state = {"layout": np.array([len(self.tasks), self.tasks[0].capacity, MEMORY_MODES.index(self.memory)])}
+        for task, storage in enumerate(self.tasks):
+            state.update(storage.state_dict(f"task{task}/"))
+        return state
+
+    def load_state_dict(self, state):
+        layout = [len(self.tasks), self.tasks[0].capacity, MEMORY_MODES.index(self.memory)]
+        if [int(x) for x in state["layout"]] != layout:
+            raise ValueError(f"buffer state of (tasks, capacity, memory index) {state['layout'].tolist()} does not "
+                             f"fit this buffer's {layout}")
+        for task, storage in enumerate(self.tasks):
+            storage.load_state_dict(state, f"task{task}/")
 
     def num_transitions(self, task):
         return self.storage(task).size

@@ -1,4 +1,4 @@
-"""The four meta-RL task families of the study (SPEC section 2), on gymnasium 1.x and MuJoCo.
+"""The four meta-RL task families of the study, on gymnasium 1.x and MuJoCo.
 
     env = make_env("point", seed=0)
     env.set_task(env.train_tasks[3])        # one row of the fixed task set
@@ -10,7 +10,7 @@ Every env carries the same task set in every process (drawn from TASK_SEED), end
 `info["success"]`, `info["position"]` (agent xy) and, for the sparse tasks, `info["dense_reward"]`
 (the ant: `info["distance"]` to the goal).
 The envs are returned bare (no gymnasium wrappers), so these attributes are reachable directly.
-The envs also own the evaluation protocol's env side (SPEC section 6): `derive_seed` gives every env
+The envs also own the evaluation protocol's env side: `derive_seed` gives every env
 its own random stream, `make_test_envs` builds the test-env set, and `env.episode_metrics` turns the
 per-step info of an episode into its metrics, so the algorithm files never branch on the env name.
 """
@@ -97,7 +97,7 @@ class TaskMixin:
 
     def episode_metrics(self, steps):
         """Episode metrics from per-step info arrays [..., H] (keys: step_metric_keys): success = the goal
-        region was reached at least once (SPEC section 6)."""
+        region was reached at least once."""
         return {"success": np.asarray(steps["success"], np.float32).max(-1)}
 
     def tick(self):

@@ -2,19 +2,26 @@
 
     python pearl.py --memory long --env cheetah
 
-The memory strategy (SPEC section 3) acts only inside `MultiTaskBuffer`: with `--memory short` the
-encoder's context comes from a task's latest collection round, with `--memory long` from its whole
-history; the RL batch holds all of a task's data in both, and only its latest round in `short-all`.
-Everything below reads top to bottom: arguments, networks, losses, data collection, evaluation,
-training loop.
+The memory strategy acts only inside `MultiTaskBuffer` (buffers.py): with `--memory short` the encoder's
+context comes from a task's latest collection round, with `--memory long` from its whole history; the
+RL batch holds all of a task's data in both, and only its latest round in `short-all`.
+Read top to bottom: hyperparameters, networks, losses, data collection, evaluation, the training loop
+(`main`), then the plumbing that pearl.py and varibad.py share.
 """
 
 import argparse
+import contextlib
 import csv
-import importlib.metadata  # the MuJoCo version, without importing it here (SPEC section 1)
+import errno
+import importlib.metadata  # the MuJoCo version, without importing MuJoCo here
+import io
 import json
 import math
+import os
+import shlex
+import signal
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,79 +34,37 @@ import torch.nn.functional as F
 from buffers import MEMORY_MODES, MultiTaskBuffer
 from envs import ENV_NAMES, derive_seed, make_env, make_test_envs
 
+ALGO = "pearl"
 # Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
 # reward_scale multiplies rewards in the Bellman target (oyster): with alpha it sets the entropy weight
 # (effective alpha = alpha / reward_scale), and it sets the critic loss against the KL term.
+# checkpoint_every: about 10 CPU-minutes of training between checkpoints.
 ENV_DEFAULTS = {
     # point: oyster's sparse-point-robot.json SAC setting (discount 0.9, reward scale 100, kl_lambda 1);
     # the README's tuning section has the runs that chose it.
     "point": dict(iterations=150, gamma=0.9, reward_scale=100.0, alpha=1.0, kl_lambda=1.0,
-                  rl_updates_per_iter=300, tasks_per_iter=5, eval_every=10),
+                  rl_updates_per_iter=300, tasks_per_iter=5, eval_every=10, checkpoint_every=100),
     "point-dense": dict(iterations=300, gamma=0.99, reward_scale=10.0, alpha=1.0, kl_lambda=0.1,
-                        rl_updates_per_iter=300, tasks_per_iter=5, eval_every=10),
+                        rl_updates_per_iter=300, tasks_per_iter=5, eval_every=10, checkpoint_every=100),
     "cheetah": dict(iterations=200, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
-                    rl_updates_per_iter=500, tasks_per_iter=5, eval_every=10),
+                    rl_updates_per_iter=500, tasks_per_iter=5, eval_every=10, checkpoint_every=60),
     # ant: the cheetah's setting for about 60 CPU-minutes (README, "The ant")
     "ant": dict(iterations=300, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
-                rl_updates_per_iter=500, tasks_per_iter=5, eval_every=25),
+                rl_updates_per_iter=500, tasks_per_iter=5, eval_every=25, checkpoint_every=60),
 }
-EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads")  # what --eval-only takes from the command line
-
-
-def positive_int(text):
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
-
-
-def non_negative_int(text):
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
-    return value
-
-
-def positive_float(text):
-    value = float(text)
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
-class HelpFormatter(argparse.RawDescriptionHelpFormatter):
-    """--help shows every default; the per-env ones (default None) are in the table at the end."""
-
-    def _get_help_string(self, action):
-        if action.default in (None, False, argparse.SUPPRESS):
-            return action.help
-        return f"{action.help} (default: {action.default})"
-
-
-def defaults_table():
-    keys = list(next(iter(ENV_DEFAULTS.values())))
-    rows = [["env"] + keys] + [[env] + [values[k] for k in keys] for env, values in ENV_DEFAULTS.items()]
-    widths = [max(len(str(row[i])) for row in rows) + 2 for i in range(len(keys) + 1)]
-    return "per-env defaults (used where the flag is not given):\n" + "\n".join(
-        "  " + "".join(str(cell).ljust(width) for cell, width in zip(row, widths)) for row in rows)
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter, epilog=defaults_table())
-    p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
-    p.add_argument("--memory", choices=MEMORY_MODES, default="short", help="memory of the inference data")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="run seed (tune on >= 100; study seeds 0-4)")
-    p.add_argument("--iterations", type=positive_int, help="training iterations (per-env default)")
-    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu", help="torch device")
-    p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads (1 for parallel runs)")
-    p.add_argument("--out", default="runs", help="parent folder of the run folder")
-    p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test from a model.pt")
+    # allow_abbrev=False: a flag is spelled out, so analyze.py plan can tell which flags a command sets
+    p = argparse.ArgumentParser(prog=f"{ALGO}.py", description=__doc__, formatter_class=HelpFormatter,
+                                epilog=defaults_table(), allow_abbrev=False)
+    add_run_flags(p, memory="short")
     # Model
     p.add_argument("--encoder", choices=("mlp", "gru"), default="mlp",
                    help="mlp: product of per-transition Gaussians; gru: a GRU over the context in order")
-    p.add_argument("--latent-dim", type=positive_int, default=5, help="size of z")
-    p.add_argument("--hidden", type=positive_int, default=128, help="width of the SAC networks")
-    p.add_argument("--encoder-hidden", type=positive_int, default=128, help="width of the context encoder")
+    p.add_argument("--latent-dim", type=int_in(1, 256), default=5, help="size of z")
+    p.add_argument("--hidden", type=int_in(1, 4096), default=128, help="width of the SAC networks")
+    p.add_argument("--encoder-hidden", type=int_in(1, 4096), default=128, help="width of the context encoder")
     # SAC and the KL term
     p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of every network")
     p.add_argument("--gamma", type=positive_float, help="discount (per-env default)")
@@ -110,40 +75,22 @@ def parse_args(argv=None):
     p.add_argument("--kl-lambda", type=float, help="weight of KL(q(z|c) || N(0, I)) in the loss (per-env default)")
     p.add_argument("--dense-critic", action="store_true", help="critic learns from the dense reward (oyster)")
     # Data collection and updates, per iteration
-    p.add_argument("--initial-episodes", type=positive_int, default=2, help="prior episodes per train task, iter 0")
-    p.add_argument("--tasks-per-iter", type=positive_int, help="train tasks given new data per iteration (per-env default)")
+    p.add_argument("--initial-episodes", type=int_in(1, 1000), default=2, help="prior episodes per train task, iter 0")
+    p.add_argument("--tasks-per-iter", type=int_in(1, 1000),
+                   help="train tasks given new data per iteration (per-env default)")
     # Oyster's split (e.g. 400 prior / 0 posterior / 600 RL-only steps): the context holds z ~ prior
     # episodes, the same kind of data the first posterior at meta-test is inferred from.
-    p.add_argument("--prior-episodes", type=non_negative_int, default=2, help="episodes with z ~ prior per task")
-    p.add_argument("--posterior-episodes", type=non_negative_int, default=0, help="episodes with z ~ posterior per task")
-    p.add_argument("--rl-episodes", type=non_negative_int, default=2, help="posterior episodes kept out of the context")
-    p.add_argument("--rl-updates-per-iter", "--updates-per-iter", type=positive_int,  # the second: SPEC section 4
+    p.add_argument("--prior-episodes", type=int_in(0, 1000), default=2, help="episodes with z ~ prior per task")
+    p.add_argument("--posterior-episodes", type=int_in(0, 1000), default=0, help="episodes with z ~ posterior per task")
+    p.add_argument("--rl-episodes", type=int_in(0, 1000), default=2, help="posterior episodes kept out of the context")
+    p.add_argument("--rl-updates-per-iter", "--updates-per-iter", type=int_in(1, 10**6),
                    help="gradient steps per iteration (per-env default)")
-    p.add_argument("--meta-batch", type=positive_int, default=8, help="tasks per gradient step")
-    p.add_argument("--batch-size", type=positive_int, default=128, help="RL transitions per task")
-    p.add_argument("--context-size", type=positive_int, default=64, help="context transitions per task")
-    p.add_argument("--buffer-capacity", type=positive_int, default=100_000, help="transitions per task (FIFO)")
-    # Evaluation
-    p.add_argument("--eval-every", type=positive_int, help="iterations between periodic evaluations (per-env default)")
-    p.add_argument("--eval-runs", type=positive_int, default=1, help="runs per test task in a periodic evaluation")
-    p.add_argument("--eval-episodes", type=positive_int, default=5, help="episodes per test run")
-    p.add_argument("--final-runs", type=positive_int, help="runs per test task in the final test (default 10, "
-                   "paper 40; with --eval-only the checkpoint's)")
-    args = p.parse_args(argv)
-    if args.eval_only:
-        p.set_defaults(**dict.fromkeys(vars(args), None))  # a second parse tells which flags were given
-        given = [key for key, value in vars(p.parse_args(argv)).items() if value is not None]
-        ignored = ["--" + key.replace("_", "-") for key in given if key not in EVAL_ONLY_FLAGS]
-        if ignored:
-            p.error(f"--eval-only uses the checkpoint's settings; {', '.join(ignored)} would be ignored "
-                    "(it takes only --final-runs, --device and --threads)")
-    else:
-        check_args(p, args)
-    if args.device == "auto":
-        args.device = "cuda" if torch.cuda.is_available() else "cpu"
-    if args.device == "cuda" and not torch.cuda.is_available():
-        p.error("--device cuda requested but CUDA is not available")
-    return p, args
+    p.add_argument("--meta-batch", type=int_in(1, 1000), default=8, help="tasks per gradient step")
+    p.add_argument("--batch-size", type=int_in(1, 8192), default=128, help="RL transitions per task")
+    p.add_argument("--context-size", type=int_in(1, 8192), default=64, help="context transitions per task")
+    p.add_argument("--buffer-capacity", type=int_in(1, 10**7), default=100_000, help="transitions per task (FIFO)")
+    add_evaluation_flags(p)
+    return p, finish_parsing(p, argv)
 
 
 def check_args(p, args):
@@ -292,9 +239,9 @@ def sac_update(agent, optimizers, buffer, args, rng, target_entropy):
         target = reward + args.gamma * (1 - rl["done"]) * (torch.min(q1_next, q2_next) - alpha * next_log_prob)
     q1, q2 = agent.critic(torch.cat([rl["obs"], z, rl["action"]], -1))
     q_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
-    optimizers["critic"].zero_grad()
+    optimizers["critic_and_encoder"].zero_grad()
     (q_loss + args.kl_lambda * kl).backward()
-    optimizers["critic"].step()
+    optimizers["critic_and_encoder"].step()
 
     # Actor: maximise min Q - alpha log pi with z detached (the actor does not train the encoder).
     obs_z = torch.cat([rl["obs"], z.detach()], -1)
@@ -379,7 +326,7 @@ def collect(agent, envs, tasks, buffer, phases, args, rng):
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
 def adaptation_test(agent, test_envs, runs, num_episodes, device, generator):
-    """Meta-test (SPEC section 6): episode 1 with z ~ prior, then z ~ posterior of all transitions so far.
+    """Meta-test: episode 1 with z ~ prior, then z ~ posterior of all transitions so far.
 
     `test_envs` holds tasks x runs envs (task-major, envs.make_test_envs); all runs are batched."""
     mu, var = prior(len(test_envs), agent.encoder.latent_dim, device)
@@ -406,88 +353,15 @@ def evaluate(agent, args, purpose, runs):
     return result
 
 
-def final_test(agent, args, path):
-    """The final adaptation test (SPEC section 6), saved compressed to `path`."""
-    result = evaluate(agent, args, "test", args.final_runs)
-    np.savez_compressed(path, **result)
-    for key in ("returns", "success", "speed_error", "final_distance"):
-        if key in result:
-            print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
-    print(f"wrote {path}")
-    return result
-
-
-# ----------------------------------------------------------------------------- run folder
-def make_run_dir(parser, args, algo):
-    """A new folder <out>/<env>__<algo>__<memory>__s<seed>__<unix time>; never an existing one."""
-    out = Path(args.out)
-    if out.is_symlink() and not out.exists():
-        parser.error(f"--out {out} is a dangling symlink")
-    if out.exists() and not out.is_dir():
-        parser.error(f"--out {out} exists and is not a directory")
-    stamp = int(time.time())
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        while True:
-            run_dir = out / f"{args.env}__{algo}__{args.memory}__s{args.seed}__{stamp}"
-            try:
-                run_dir.mkdir()  # never reuse a folder: another run's results stay intact
-                return run_dir
-            except FileExistsError:
-                stamp += 1
-    except OSError as error:
-        parser.error(f"--out {out} is not writable ({error.strerror or error})")
-
-
-def library_versions():
-    return {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
-            "mujoco": importlib.metadata.version("mujoco"), "python": sys.version.split()[0]}
-
-
-def eval_only(parser, args, algo):
-    """--eval-only PATH: rebuild the agent from a checkpoint and re-run the final test next to it."""
-    path = Path(args.eval_only)
-    if not path.is_file():
-        parser.error(f"--eval-only: checkpoint file {path} does not exist")
-    try:  # weights_only: tensors and plain data only, so opening a file cannot run code
-        checkpoint = torch.load(path, map_location=args.device, weights_only=True)
-    except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
-        parser.error(f"--eval-only: {path} is not a readable checkpoint (torch.load failed: {type(error).__name__})")
-    if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == algo
-            and isinstance(checkpoint.get("config"), dict) and isinstance(checkpoint.get("model"), dict)):
-        parser.error(f"--eval-only: {path} is not a {algo}.py checkpoint (a dict with algo, config and model)")
-    missing = sorted(set(vars(args)) - set(checkpoint["config"]))
-    if missing:
-        parser.error(f"--eval-only: the config in {path} lacks {', '.join(missing)}")
-    saved = argparse.Namespace(**checkpoint["config"])
-    saved.device, saved.final_runs = args.device, args.final_runs or saved.final_runs
-    if saved.env not in ENV_NAMES or not isinstance(saved.final_runs, int) or saved.final_runs < 1:
-        parser.error(f"--eval-only: the config in {path} has env {saved.env!r} and final_runs {saved.final_runs!r}")
-    try:
-        env = make_env(saved.env)
-        agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved).to(args.device)
-        agent.load_state_dict(checkpoint["model"])
-    except (TypeError, ValueError, RuntimeError) as error:  # config values or weights that do not fit
-        reason = str(error).strip().splitlines()[0][:120] if str(error).strip() else ""
-        parser.error(f"--eval-only: {path} does not match the network built from its config "
-                     f"({type(error).__name__}: {reason})")
-    return final_test(agent, saved, path.parent / f"adaptation_eval_{time.time_ns()}.npz")
-
-
-def mean_losses(losses):
-    return {key: float(np.mean([loss[key] for loss in losses])) for key in losses[0]}
-
-
 # ----------------------------------------------------------------------------- training loop
 def main(argv=None):
     parser, args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    checkpoint = None
+    if args.resume or args.eval_only:  # the recorded config replaces the command line's
+        args, checkpoint = recorded_run(parser, args)
     if args.eval_only:
-        return eval_only(parser, args, "pearl")
-    run_dir = make_run_dir(parser, args, "pearl")
-    command_line = sys.argv[1:] if argv is None else list(argv)  # analyze.py plan matches runs by their flags
-    config = dict(vars(args), algo="pearl", versions=library_versions(), command_line=command_line)
-    (run_dir / "config.json").write_text(json.dumps(config, indent=2))
+        return eval_only(parser, args, checkpoint, argv)
     print("config:", " ".join(f"{key}={value}" for key, value in vars(args).items()), flush=True)
     torch.manual_seed(args.seed)  # the training RNGs; evaluation has its own (see evaluate)
     rng = np.random.default_rng(args.seed)
@@ -498,7 +372,8 @@ def main(argv=None):
     obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
     agent = Agent(obs_dim, act_dim, args).to(args.device)
     optimizers = {
-        "critic": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters()), lr=args.lr),
+        "critic_and_encoder": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters()),
+                                               lr=args.lr),
         "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
         "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
     }
@@ -508,49 +383,446 @@ def main(argv=None):
     phases = [("prior", True)] * args.prior_episodes + [("posterior", True)] * args.posterior_episodes
     phases += [("posterior", False)] * args.rl_episodes  # RL-only: kept out of the context (oyster)
     eval_metrics = {"return": "returns", **{key: key for key in envs[0].episode_metric_keys}}  # column: result key
-    eval_columns = [f"eval_{name}_ep{e + 1}" for name in eval_metrics for e in range(args.eval_episodes)]
 
-    progress_file, progress = open(run_dir / "progress.csv", "w", newline=""), None
-    start, env_steps, updates, last_eval = time.time(), 0, 0, "-"
-    for iteration in range(args.iterations):
-        # Data collection (oyster): at iteration 0 every train task gets prior episodes, so that every
-        # task has context; then each iteration a few tasks get prior, posterior and RL-only episodes.
-        if iteration == 0:
-            for first in range(0, len(train_tasks), len(envs)):
-                tasks = list(range(first, min(first + len(envs), len(train_tasks))))
-                env_steps += collect(agent, envs, tasks, buffer, initial_phases, args, rng)
-        tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
-        env_steps += collect(agent, envs, tasks, buffer, phases, args, rng)
+    trained = (agent, optimizers, buffer, rng, envs)  # what a checkpoint holds, with the counters in `loop`
+    loop = dict(iteration=0, checkpoint=0, env_steps=0, updates=0, rows=[])
+    with one_line_stops(lambda: resume_hint(loop, args)):
+        run_dir = start_run(parser, args, argv, checkpoint, loop, trained)
+        start = clock_start(loop)
+        for iteration in range(loop["iteration"], args.iterations):
+            # Data collection (oyster): at iteration 0 every train task gets prior episodes, so that every
+            # task has context; then each iteration a few tasks get prior, posterior and RL-only episodes.
+            if iteration == 0:
+                for first in range(0, len(train_tasks), len(envs)):
+                    tasks = list(range(first, min(first + len(envs), len(train_tasks))))
+                    loop["env_steps"] += collect(agent, envs, tasks, buffer, initial_phases, args, rng)
+            tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
+            loop["env_steps"] += collect(agent, envs, tasks, buffer, phases, args, rng)
 
-        losses = mean_losses([sac_update(agent, optimizers, buffer, args, rng, target_entropy)
-                              for _ in range(args.rl_updates_per_iter)])
-        updates += args.rl_updates_per_iter
-        row = dict(iteration=iteration, env_steps=env_steps, updates=updates, wall_time_s=round(time.time() - start, 2),
-                   **losses, inference_window_max=max(map(buffer.num_inference_transitions, range(len(train_tasks)))))
-        if (iteration + 1) % args.eval_every == 0 or iteration == args.iterations - 1:
-            result = evaluate(agent, args, "eval", args.eval_runs)
-            row.update({f"eval_{name}_ep{e + 1}": float(result[key][..., e].mean())
-                        for name, key in eval_metrics.items() for e in range(args.eval_episodes)})
-            last_eval = " ".join(f"{r:.1f}" for r in result["returns"].mean((0, 1)))
-        if progress is None:  # the columns are the first row's keys, so a new loss is one line in sac_update
-            progress = csv.DictWriter(progress_file, fieldnames=list(row) + [c for c in eval_columns if c not in row])
-            progress.writeheader()
-        progress.writerow(row)
-        progress_file.flush()
-        bad = [key for key, value in losses.items() if not math.isfinite(value)]
-        if bad:
-            progress_file.close()
-            sys.exit(f"error: non-finite {bad[0]} at iteration {iteration}; stopping (run folder {run_dir} kept)")
-        elapsed = time.time() - start
-        eta = elapsed / (iteration + 1) * (args.iterations - iteration - 1)
-        print(f"iter {iteration + 1}/{args.iterations} | env steps {env_steps} | {env_steps / elapsed:.0f} steps/s | "
-              f"eval return/ep {last_eval} | ETA {eta / 60:.1f} min", flush=True)
-    progress_file.close()
+            losses = mean_losses([sac_update(agent, optimizers, buffer, args, rng, target_entropy)
+                                  for _ in range(args.rl_updates_per_iter)])
+            loop["updates"] += args.rl_updates_per_iter
+            row = dict(iteration=iteration, env_steps=loop["env_steps"], updates=loop["updates"],
+                       wall_time_s=round(time.time() - start, 2), **losses,
+                       inference_window_max=max(map(buffer.num_inference_transitions, range(len(train_tasks)))))
+            stop_if_diverged(run_dir, loop, row, agent, losses, args)
+            if (iteration + 1) % args.eval_every == 0 or iteration == args.iterations - 1:
+                result = evaluate(agent, args, "eval", args.eval_runs)
+                row.update({f"eval_{name}_ep{e + 1}": float(result[key][..., e].mean())
+                            for name, key in eval_metrics.items() for e in range(args.eval_episodes)})
+            log_iteration(run_dir, loop, row, args)
+            if (iteration + 1) % args.checkpoint_every == 0 or iteration == args.iterations - 1:
+                save_checkpoint(run_dir, args, loop, trained)
+        return finish_run(run_dir, args, agent)
 
-    torch.save({"algo": "pearl", "config": vars(args), "model": agent.state_dict()}, run_dir / "model.pt")
+
+# ============================================================================= plumbing
+# Everything below is the same in pearl.py and varibad.py (tests/test_cli.py checks it) and is not part
+# of the algorithm: argument types, run folders, files written atomically, checkpoints and resume,
+# Ctrl-C / SIGTERM, the progress log and --eval-only. A first reading can stop here.
+RESUME_FLAGS = ("resume", "threads", "device", "iterations")  # what --resume takes from the command line
+EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads", "out")  # and --eval-only
+
+
+def int_in(low, high):
+    """An argparse type: an integer in [low, high]. The upper bounds keep a typo (1e10 rollouts, a width of
+    10^7) from passing the checks and then failing, after the run folder exists, in an allocation."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{low}, {high}], got {text}")
+        return value
+    return parse
+
+
+def positive_float(text):
+    value = float(text)
+    if not value > 0 or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """--help shows every default (0 too); the per-env ones (default None) are in the table at the end."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or action.default is argparse.SUPPRESS:
+            return action.help
+        return f"{action.help} (default: {action.default})"
+
+
+def defaults_table():
+    keys = list(next(iter(ENV_DEFAULTS.values())))
+    rows = [["env"] + keys] + [[env] + [values[k] for k in keys] for env, values in ENV_DEFAULTS.items()]
+    widths = [max(len(str(row[i])) for row in rows) + 2 for i in range(len(keys) + 1)]
+    return "per-env defaults (used where the flag is not given):\n" + "\n".join(
+        "  " + "".join(str(cell).ljust(width) for cell, width in zip(row, widths)) for row in rows)
+
+
+def add_run_flags(p, memory):
+    """The flags every run takes: what to train, where it writes, and how it stops and resumes."""
+    p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
+    p.add_argument("--memory", choices=MEMORY_MODES, default=memory, help="memory of the inference data")
+    p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="run seed (tune on >= 100; study seeds 0-4)")
+    p.add_argument("--iterations", type=int_in(1, 10**7), help="training iterations (per-env default)")
+    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu", help="torch device")
+    p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (a 2nd thread gains ~30%% "
+                   "alone, and is up to 27x slower beside another busy process)")
+    p.add_argument("--out", default="runs", help="parent folder of the run folder")
+    p.add_argument("--checkpoint-every", type=int_in(1, 10**7),
+                   help="iterations between checkpoints, also written at the end (per-env default: ~10 CPU-minutes)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its checkpoint.pt; takes only --threads, "
+                   "--device and a larger --iterations (to extend a finished run)")
+    p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test of a model.pt or "
+                   "checkpoint.pt, next to it or, with --out, as a new run folder")
+
+
+def add_evaluation_flags(p):
+    p.add_argument("--eval-every", type=int_in(1, 10**7),
+                   help="iterations between periodic evaluations (per-env default)")
+    p.add_argument("--eval-runs", type=int_in(1, 200), default=1, help="runs per test task in a periodic evaluation")
+    p.add_argument("--eval-episodes", type=int_in(1, 100), default=5, help="episodes per test run")
+    p.add_argument("--final-runs", type=int_in(1, 200), help="runs per test task in the final test (default 10, "
+                   "paper 40; with --eval-only the checkpoint's)")
+
+
+def finish_parsing(p, argv):
+    """A new run resolves and checks its settings (check_args). --resume and --eval-only use the recorded
+    settings: they get only the flags they take (RESUME_FLAGS, EVAL_ONLY_FLAGS), None where not given."""
+    args = p.parse_args(argv)
+    if args.resume and args.eval_only:
+        p.error("--resume and --eval-only exclude each other")
+    if args.resume or args.eval_only:
+        allowed = RESUME_FLAGS if args.resume else EVAL_ONLY_FLAGS
+        defaults = {action.dest: action.default for action in p._actions}
+        p.set_defaults(**dict.fromkeys(vars(args), None))  # a second parse tells which flags were given
+        given = p.parse_args(argv)
+        p.set_defaults(**defaults)
+        refused = ["--" + key.replace("_", "-") for key, value in vars(given).items()
+                   if value is not None and key not in allowed]
+        if refused:
+            p.error(f"{'--resume' if args.resume else '--eval-only'} uses the recorded settings; {', '.join(refused)} "
+                    f"would be ignored (it takes only {', '.join('--' + f.replace('_', '-') for f in allowed[1:])})")
+        given.threads, given.device = args.threads, args.device
+        args = given
+    else:
+        check_args(p, args)
+    if args.device == "auto":
+        args.device = "cuda" if torch.cuda.is_available() else "cpu"
+    if args.device == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda requested but CUDA is not available")
+    return args
+
+
+def checked_config(p, config, source):
+    """A config read from a file, checked as the command line would be: the parser's own types, bounds and
+    choices for every value, then check_args."""
+    actions = [action for action in p._actions if action.dest != "help"]
+    missing = [action.dest for action in actions if action.dest not in config and action.default is not None]
+    if missing:
+        p.error(f"{source}: the recorded config lacks {', '.join(missing)}")
+    values = {action.dest: config.get(action.dest) for action in actions}
+    for action in actions:
+        value = values[action.dest]
+        if value is None and action.default is None:
+            continue
+        try:
+            ok = isinstance(value, bool) == (action.nargs == 0)  # flags without a value hold booleans, others never
+            ok = ok and (action.type is None or action.type(str(value)) == value)
+            ok = ok and (action.type is not None or action.nargs == 0 or isinstance(value, str))
+            ok = ok and (action.choices is None or value in action.choices)
+        except (argparse.ArgumentTypeError, ValueError):
+            ok = False
+        if not ok:
+            flag = "--" + action.dest.replace("_", "-")
+            p.error(f"{source}: the recorded {action.dest} = {value!r} is not a value {flag} takes")
+    args = argparse.Namespace(**values)
+    check_args(p, args)
+    return args
+
+
+def recorded_run(p, args):
+    """--resume RUN_DIR / --eval-only PATH: the run's recorded config (with the flags given now) and its checkpoint."""
+    flag = "--resume" if args.resume else "--eval-only"
+    path = Path(args.resume) / "checkpoint.pt" if args.resume else Path(args.eval_only)
+    try:
+        found = path.is_file()
+    except OSError as error:  # e.g. a name longer than the OS allows
+        p.error(f"{flag}: {path} is not usable ({error.strerror})")
+    if not found:
+        p.error(f"{flag}: {path} does not exist" + (" (a run stopped before its first checkpoint starts again)"
+                                                     if args.resume else ""))
+    try:  # weights_only: tensors and plain data only, so opening a file cannot run code
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
+        p.error(f"{flag}: {path} is not a readable checkpoint (torch.load failed: {type(error).__name__})")
+    needed = ("config", "model") + (("optimizers", "buffer", "rng", "loop") if args.resume else ())
+    if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == ALGO and all(k in checkpoint for k in needed)
+            and isinstance(checkpoint["config"], dict)):
+        p.error(f"{flag}: {path} is not a {ALGO}.py checkpoint (a dict with algo, {', '.join(needed)})")
+    saved = checked_config(p, checkpoint["config"], path)
+    saved.threads, saved.device = args.threads, args.device
+    if args.eval_only:
+        saved.eval_only, saved.out, saved.final_runs = args.eval_only, args.out, args.final_runs or saved.final_runs
+        return saved, checkpoint
+    done = checkpoint["loop"].get("iteration") if isinstance(checkpoint["loop"], dict) else None
+    if not isinstance(done, int):
+        p.error(f"--resume: {path} holds no iteration count")
+    if (args.iterations or saved.iterations) < saved.iterations:
+        p.error(f"--resume: --iterations {args.iterations} is below the run's {saved.iterations}; "
+                "a run can only be extended")
+    saved.iterations, saved.resume = args.iterations or saved.iterations, args.resume
+    if (path.parent / "adaptation.npz").exists() and saved.iterations <= done:
+        p.error(f"--resume: {path.parent} is finished ({done} iterations and its final test); "
+                f"--iterations M > {done} extends it")
+    return saved, checkpoint
+
+
+def make_run_dir(p, args):
+    """A new folder <out>/<env>__<algo>__<memory>__s<seed>__<unix time>; never an existing one."""
+    out = Path(args.out)
+    try:
+        if out.is_symlink() and not out.exists():
+            p.error(f"--out {out} is a dangling symlink")
+        if out.exists() and not out.is_dir():
+            p.error(f"--out {out} exists and is not a directory")
+        stamp = int(time.time())
+        out.mkdir(parents=True, exist_ok=True)
+        while True:
+            run_dir = out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}"
+            try:
+                run_dir.mkdir()  # never reuse a folder: another run's results stay intact
+                return run_dir
+            except FileExistsError:
+                stamp += 1
+    except OSError as error:
+        p.error(f"--out {out} is not writable ({error.strerror or error})")
+
+
+def run_config(args, argv):
+    """What config.json records: every setting, the library versions and the command line."""
+    command_line = sys.argv[1:] if argv is None else list(argv)  # analyze.py plan matches runs by their settings
+    versions = {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
+                "mujoco": importlib.metadata.version("mujoco"), "python": sys.version.split()[0]}
+    return json.dumps(dict(vars(args), algo=ALGO, versions=versions, command_line=command_line), indent=2).encode()
+
+
+class WriteError(Exception):
+    """A file could not be written (a full disk, a read-only folder): the run ends with one line."""
+
+
+class Interrupted(Exception):
+    """Raised by the SIGINT / SIGTERM handler, so that the run ends with one line instead of a traceback."""
+
+    def __init__(self, signum):
+        super().__init__(f"interrupted by {signal.Signals(signum).name}")
+        self.exit_code = 128 + signum  # 130 for Ctrl-C, 143 for SIGTERM (what Slurm sends)
+
+
+def write_atomically(path, data):
+    """Write bytes to a temporary file beside `path`, then rename it over `path`: a kill or a full disk
+    leaves the old file or the new one, never a truncated one."""
+    temp = path.with_name(f".{path.name}.tmp")
+    try:
+        with open(temp, "wb") as file:
+            file.write(data)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temp, path)
+    except BaseException as error:
+        with contextlib.suppress(OSError):
+            temp.unlink()
+        if isinstance(error, OSError):
+            reason = "no space left on the device" if error.errno in (errno.ENOSPC, errno.EDQUOT) else error.strerror
+            raise WriteError(f"error: {reason} writing {path}") from None
+        raise
+
+
+def torch_bytes(obj):
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return buffer.getbuffer()
+
+
+@contextlib.contextmanager
+def one_line_stops(where):
+    """Ctrl-C, SIGTERM and a failed write end the program with one line, the message and then where(): how
+    far it got and how to go on; exit 130 / 143 for the signals, 1 for the write."""
+    def on_signal(signum, frame):
+        raise Interrupted(signum)
+    previous = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    except (Interrupted, WriteError) as stop:
+        print(f"{stop}; {where()}", file=sys.stderr, flush=True)
+        raise SystemExit(getattr(stop, "exit_code", 1)) from None
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def start_run(p, args, argv, checkpoint, loop, trained):
+    """The run folder: a new one with its config.json, or for --resume the run's own, with the training state
+    and the loop counters restored from checkpoint.pt and progress.csv cut back to the checkpoint's rows
+    (the rows after it are redone, not duplicated). A finished run that is extended keeps its final test as
+    adaptation_iter<N>.npz (and model_iter<N>.pt)."""
+    if checkpoint is None:
+        loop["run_dir"] = str(make_run_dir(p, args))
+        write_atomically(Path(loop["run_dir"]) / "config.json", run_config(args, argv))
+        return Path(loop["run_dir"])
+    run_dir, (agent, optimizers, buffer, rng, envs) = Path(args.resume), trained
+    try:
+        agent.load_state_dict(checkpoint["model"])
+        for name, optimizer in optimizers.items():
+            optimizer.load_state_dict(checkpoint["optimizers"][name])
+        buffer.load_state_dict({key: value.numpy() for key, value in checkpoint["buffer"].items()})
+        rng.bit_generator.state = checkpoint["rng"]["numpy"]
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        if args.device == "cuda":
+            torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
+        for env, (env_state, space_state) in zip(envs, checkpoint["rng"]["envs"], strict=True):
+            env.np_random.bit_generator.state, env.action_space.np_random.bit_generator.state = env_state, space_state
+        loop.update(checkpoint["loop"], run_dir=str(run_dir))
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        p.error(f"--resume: {run_dir / 'checkpoint.pt'} does not fit the run built from its config "
+                f"({type(error).__name__})")
+    config = json.loads(run_config(args, argv))
+    with contextlib.suppress(OSError, ValueError):  # keep the first command line; record the new settings
+        config["command_line"] = json.loads((run_dir / "config.json").read_text())["command_line"]
+    write_atomically(run_dir / "config.json", json.dumps(config, indent=2).encode())
+    write_atomically(run_dir / "progress.csv", progress_bytes(loop["rows"]))
+    if (run_dir / "adaptation.npz").exists():  # extending a finished run: keep its final test and model
+        os.replace(run_dir / "adaptation.npz", run_dir / f"adaptation_iter{loop['iteration']}.npz")
+        with contextlib.suppress(FileNotFoundError):
+            os.replace(run_dir / "model.pt", run_dir / f"model_iter{loop['iteration']}.pt")
+    print(f"resumed {run_dir} after iteration {loop['iteration']} of {args.iterations}", flush=True)
+    return run_dir
+
+
+def save_checkpoint(run_dir, args, loop, trained):
+    """checkpoint.pt: everything the rest of the run depends on (networks, optimizers, alpha, the buffer,
+    every random generator, the counters and the progress rows). Evaluation keeps no state between calls
+    (each builds its envs and generator from the run seed), so it needs none here."""
+    agent, optimizers, buffer, rng, envs = trained
+    state = {"algo": ALGO, "config": vars(args), "model": agent.state_dict(),
+             "loop": dict(loop, checkpoint=loop["iteration"]),
+             "optimizers": {name: optimizer.state_dict() for name, optimizer in optimizers.items()},
+             "buffer": {key: torch.from_numpy(value) for key, value in buffer.state_dict().items()},
+             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
+                     "cuda": torch.cuda.get_rng_state_all() if args.device == "cuda" else [],
+                     "envs": [[env.np_random.bit_generator.state, env.action_space.np_random.bit_generator.state]
+                              for env in envs]}}
+    write_atomically(run_dir / "checkpoint.pt", torch_bytes(state))
+    loop["checkpoint"] = loop["iteration"]  # only once it is on disk: a signal while writing names the one before
+
+
+def progress_bytes(rows):
+    """progress.csv: one row per iteration; the columns are the rows' keys in order (evaluation columns from
+    the first evaluated row), so a new loss is one line in an update function."""
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(dict.fromkeys(key for row in rows for key in row)))
+    writer.writeheader()
+    writer.writerows(rows)
+    return text.getvalue().encode()
+
+
+def log_iteration(run_dir, loop, row, args):
+    """Add an iteration's row to progress.csv (rewritten whole, atomically) and print the progress line."""
+    loop["rows"].append(row)
+    loop["iteration"] = row["iteration"] + 1
+    write_atomically(run_dir / "progress.csv", progress_bytes(loop["rows"]))
+    evaluated = [r for r in loop["rows"] if "eval_return_ep1" in r]
+    last_eval = " ".join(f"{r[f'eval_return_ep{e + 1}']:.1f}" for r in evaluated[-1:]
+                         for e in range(args.eval_episodes))
+    elapsed = max(row["wall_time_s"], 1e-9)
+    eta = elapsed / loop["iteration"] * (args.iterations - loop["iteration"])
+    print(f"iter {loop['iteration']}/{args.iterations} | env steps {row['env_steps']} | "
+          f"{row['env_steps'] / elapsed:.0f} steps/s | eval return/ep {last_eval or '-'} | ETA {eta / 60:.1f} min",
+          flush=True)
+
+
+def stop_if_diverged(run_dir, loop, row, agent, losses, args):
+    """A non-finite loss or weight ends the run before it evaluates (NaN actions would reach the envs)."""
+    bad = [key for key, value in losses.items() if not math.isfinite(value)]
+    if not bad and not all(torch.isfinite(p).all() for p in agent.parameters()):
+        bad = ["network weight"]
+    if bad:
+        log_iteration(run_dir, loop, row, args)
+        sys.exit(f"error: non-finite {bad[0]} at iteration {row['iteration']}; stopping (run folder {run_dir} kept)")
+
+
+def clock_start(loop):
+    """time.time() at which the run would have started: a resumed run's clock goes on from its last row."""
+    return time.time() - (loop["rows"][-1]["wall_time_s"] if loop["rows"] else 0.0)
+
+
+def resume_hint(loop, args):
+    where = f"stopped after {loop['iteration']} of {args.iterations} iterations; "
+    if not loop["checkpoint"]:
+        return where + f"no checkpoint yet (the first comes after {args.checkpoint_every}): start the run again"
+    return (where + f"last checkpoint after {loop['checkpoint']}; resume with: "
+            f"python {ALGO}.py --resume {shlex.quote(loop['run_dir'])}")
+
+
+def mean_losses(losses):
+    return {key: float(np.mean([loss[key] for loss in losses])) for key in losses[0]}
+
+
+def final_test(agent, args, path):
+    """The final adaptation test (20 test tasks x --final-runs runs x --eval-episodes), saved compressed."""
+    result = evaluate(agent, args, "test", args.final_runs)
+    npz = io.BytesIO()
+    np.savez_compressed(npz, **result)
+    write_atomically(path, npz.getbuffer())
+    for key in ("returns", "success", "speed_error", "final_distance"):
+        if key in result:
+            print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
+    print(f"wrote {path}")
+    return result
+
+
+def finish_run(run_dir, args, agent):
+    """The final test, then model.pt (after adaptation.npz: a model.pt means the run is complete)."""
     final_test(agent, args, run_dir / "adaptation.npz")
+    model = {"algo": ALGO, "config": vars(args), "model": agent.state_dict()}  # what --eval-only reads
+    write_atomically(run_dir / "model.pt", torch_bytes(model))
     print(f"run folder: {run_dir}")
     return run_dir
+
+
+def eval_only(p, args, checkpoint, argv):
+    """--eval-only PATH: the final test of a saved agent, written next to PATH or, with --out DIR, as a new
+    run folder in DIR (the recorded config, a copy of the training's progress.csv) that analyze.py reads."""
+    source = Path(args.eval_only)
+    env = make_env(args.env)
+    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], args).to(args.device)
+    try:
+        agent.load_state_dict(checkpoint["model"])
+    except (TypeError, ValueError, RuntimeError) as error:  # weights that do not fit the recorded config
+        p.error(f"--eval-only: {source} does not match the network built from its config ({type(error).__name__})")
+    with one_line_stops(lambda: "the final test was not written"):
+        return final_test(agent, args, eval_only_path(p, args, source, argv))
+
+
+def eval_only_path(p, args, source, argv):
+    """Where --eval-only writes, checked before the test (which takes minutes)."""
+    if args.out is None:
+        try:
+            tempfile.TemporaryFile(dir=source.parent).close()
+        except OSError as error:
+            p.error(f"--eval-only: cannot write beside {source} ({error.strerror}); "
+                    "--out DIR writes a run folder there")
+        return source.parent / f"adaptation_eval_{time.time_ns()}.npz"
+    if not (source.parent / "progress.csv").is_file():
+        p.error(f"--eval-only --out: no progress.csv beside {source} "
+                "(a run folder for analyze.py needs the training's)")
+    run_dir = make_run_dir(p, args)
+    write_atomically(run_dir / "config.json", run_config(args, argv))
+    write_atomically(run_dir / "progress.csv", (source.parent / "progress.csv").read_bytes())
+    return run_dir / "adaptation.npz"
 
 
 if __name__ == "__main__":

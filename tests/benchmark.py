@@ -9,10 +9,12 @@ and returns its rows; register it in SECTIONS (PEARL / VariBAD sections go there
 """
 
 import argparse
+import math
 import os
 import platform
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -297,7 +299,7 @@ def bench_pearl(args):
             for first in range(0, len(tasks), len(env_pool)):
                 pearl.collect(agent, env_pool, tasks[first:first + len(env_pool)], buffer, [("prior", True)], cfg, rng)
             optimizers = {
-                "critic": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters())),
+                "critic_and_encoder": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters())),
                 "actor": torch.optim.Adam(agent.actor.parameters()), "alpha": torch.optim.Adam([agent.log_alpha])}
             pearl_rate = rate(lambda: pearl.sac_update(agent, optimizers, buffer, cfg, rng, -float(act_dim)), args.seconds)
             batch = cfg.meta_batch * cfg.batch_size
@@ -344,6 +346,96 @@ def bench_varibad(args):
     return rows
 
 
+def filled_run(module, env_name):
+    """The training state at the end of a default-budget run of `module` on `env_name`: networks, optimizers
+    and a buffer holding as many transitions per task as the default iterations collect (random numbers,
+    which torch.save stores as they are, so the size is the real one)."""
+    import torch
+
+    _, args = module.parse_args(["--env", env_name])
+    env_pool = [envs.make_env(env_name, seed=i) for i in range(args.tasks_per_iter)]
+    obs_dim, act_dim, horizon = (env_pool[0].observation_space.shape[0], env_pool[0].action_space.shape[0],
+                                 env_pool[0].max_episode_steps)
+    agent = module.Agent(obs_dim, act_dim, args)
+    optimizers = {name: torch.optim.Adam(agent.parameters()) for name in ("critic", "actor")}
+    num_tasks = len(env_pool[0].train_tasks)
+    if module.__name__ == "pearl":  # one trajectory per episode
+        length, initial = horizon, args.initial_episodes
+        per_round = args.prior_episodes + args.posterior_episodes + args.rl_episodes
+        keys = {"obs": obs_dim, "action": act_dim, "reward": None, "dense_reward": None, "next_obs": obs_dim, "done": None}
+    else:  # one trajectory per BAMDP rollout
+        length, initial, per_round = args.episodes_per_task * horizon, args.initial_rollouts, args.rollouts_per_task
+        keys = {"obs": obs_dim, "action": act_dim, "reward": None, "next_obs": obs_dim, "done": None,
+                "belief": 2 * args.latent_dim, "next_belief": 2 * args.latent_dim}
+    rng = np.random.default_rng(0)
+    buffer = MultiTaskBuffer(num_tasks, memory=args.memory, capacity=args.buffer_capacity)
+    rounds = [list(range(num_tasks))] * initial + [rng.choice(num_tasks, args.tasks_per_iter, replace=False)
+                                                   for _ in range(args.iterations) for _ in range(per_round)]
+    for tasks in rounds:
+        for task in tasks:
+            buffer.add_trajectory(int(task), {key: rng.standard_normal((length,) if dim is None else (length, dim))
+                                              .astype(np.float32) for key, dim in keys.items()})
+    row = {"iteration": 0, "env_steps": 0, "wall_time_s": 0.0, **{f"column_{i}": 0.5 for i in range(30)}}
+    loop = dict(iteration=args.iterations, checkpoint=0, env_steps=0, updates=0, rows=[dict(row)] * args.iterations)
+    return args, loop, (agent, optimizers, buffer, rng, env_pool)
+
+
+def bench_checkpoint(args):
+    """Size and write time of checkpoint.pt at the end of each env's default budget, and its load time."""
+    import tempfile
+
+    import torch
+
+    import pearl
+    import varibad
+
+    torch.set_num_threads(1)
+    rows = []
+    for module in (pearl, varibad):
+        for env_name in ("point", "cheetah", "ant"):
+            run_args, loop, trained = filled_run(module, env_name)
+            transitions = sum(trained[2].num_transitions(t) for t in range(len(trained[2].tasks)))
+            with tempfile.TemporaryDirectory() as folder:
+                start = time.perf_counter()
+                module.save_checkpoint(Path(folder), run_args, loop, trained)
+                write_s = time.perf_counter() - start
+                size = (Path(folder) / "checkpoint.pt").stat().st_size
+                start = time.perf_counter()
+                torch.load(Path(folder) / "checkpoint.pt", weights_only=True)
+                load_s = time.perf_counter() - start
+            rows.append([module.__name__, env_name, str(run_args.iterations), f"{transitions:,}",
+                         f"{size / 2**20:,.1f}", f"{write_s:.2f}", f"{load_s:.2f}", str(run_args.checkpoint_every)])
+    print_table("checkpoint.pt at the end of the default budget (written atomically: temp file, fsync, rename)",
+                ["algo", "env", "iterations", "transitions", "MiB", "write s", "load s", "checkpoint every"], rows)
+    return rows
+
+
+def bench_busy(args):
+    """A short run's wall time beside one busy process (a Python loop on one core), with the default
+    --threads and with 1 and 2 threads. Two threads wait on each other when the other core is taken."""
+    import subprocess
+    import tempfile
+
+    command = [sys.executable, os.path.join(REPO_ROOT, "varibad.py"), "--env", "point", "--iterations", "2",
+               "--rl-updates-per-iter", "50", "--vae-updates-per-iter", "5", "--final-runs", "2"]
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    times = {}
+    try:
+        with tempfile.TemporaryDirectory() as out:
+            variants = [("default", []), ("--threads 1", ["--threads", "1"])] * 2 + [("--threads 2", ["--threads", "2"])]
+            for label, extra in variants:  # the fastest of two interleaved tries (one of the slow variant)
+                start = time.perf_counter()
+                subprocess.run(command + extra + ["--out", out], check=True, capture_output=True)
+                times[label] = min(times.get(label, math.inf), time.perf_counter() - start)
+    finally:
+        busy.kill()
+        busy.wait()
+    rows = [[label, f"{seconds:.1f}", f"{seconds / times['--threads 1']:.2f}x"] for label, seconds in times.items()]
+    print_table(f"beside one busy process: {' '.join(command[1:])} (wall s; ratio to --threads 1)",
+                ["threads", "wall s", "ratio"], rows)
+    return rows
+
+
 # ---------------------------------------------------------------------------------------------
 # Driver
 # ---------------------------------------------------------------------------------------------
@@ -353,6 +445,8 @@ SECTIONS = {
     "buffer": bench_buffer,
     "pearl": bench_pearl,
     "varibad": bench_varibad,
+    "checkpoint": bench_checkpoint,
+    "busy": bench_busy,
 }
 
 

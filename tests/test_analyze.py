@@ -1,4 +1,4 @@
-"""analyze.py on small synthetic run folders with planted numbers (SPEC section 7)."""
+"""analyze.py on small synthetic run folders with planted numbers."""
 import json
 import os
 import subprocess
@@ -390,3 +390,77 @@ def test_latent_order_is_one_for_latents_that_sort_the_tasks_and_zero_for_noise(
     cheetah = analyze.latent_order(np.linspace(0, 3, 20)[:, None, None] + 0 * noise[..., :1],
                                    np.linspace(0, 3, 20)[:, None], "cheetah")
     assert cheetah > 0.9  # a 1-d task parameter (target velocity) works the same way
+
+
+def test_runs_with_wrong_types_or_shapes_are_skipped_with_a_reason(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    make_run(runs, "point", "pearl", "short", 0, success=1.0, returns=[5] * 5)  # the one valid run
+    nan_time = make_run(runs, "point", "pearl", "short", 1, 1.0, [5] * 5)
+    lines = (nan_time / "progress.csv").read_text().splitlines()
+    cells = lines[-1].split(",")
+    cells[3] = "nan"  # wall_time_s
+    (nan_time / "progress.csv").write_text("\n".join(lines[:-1] + [",".join(cells)]) + "\n")
+    string_field = make_run(runs, "point", "varibad", "short", 2, 1.0, [5] * 5, episodes_per_task="2")
+    string_seed = make_run(runs, "point", "pearl", "short", 3, 1.0, [5] * 5)
+    config = json.loads((string_seed / "config.json").read_text())
+    (string_seed / "config.json").write_text(json.dumps(dict(config, seed="3")))
+    odd = {}
+    for key, seed in (("positions", 4), ("tasks", 5)):
+        odd[key] = make_run(runs, "point", "pearl", "short", seed, 1.0, [5] * 5)
+        with np.load(odd[key] / "adaptation.npz") as data:
+            arrays = {k: data[k] for k in data.files}
+        arrays[key] = np.concatenate([arrays[key], arrays[key][..., :1]], axis=-1)  # a third coordinate
+        np.savez(odd[key] / "adaptation.npz", **arrays)
+    assert analyze.main([str(runs), "--out", str(tmp_path / "figures")]) == 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "found 1 runs in 1 groups" in err
+    assert f"skipping {nan_time}: progress.csv's last row has env_steps 6000.0 and wall_time_s nan" in err
+    assert f'skipping {string_field}: config.json has episodes_per_task = "2", expected an integer >= 0' in err
+    assert f'skipping {string_seed}: config.json has seed = "3"' in err
+    for key, folder in odd.items():
+        assert f"skipping {folder}: adaptation.npz array {key} has shape" in err
+    assert "nan" not in (tmp_path / "figures" / "summary.md").read_text(encoding="utf-8")
+
+
+def test_seeds_that_match_no_run_say_so_and_write_nothing(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    for seed in (0, 1):
+        make_run(runs, "point", "pearl", "short", seed, 1.0, [5] * 5)
+    with pytest.raises(SystemExit) as exit_info:
+        analyze.main([str(runs), "--out", str(tmp_path / "figures"), "--seeds", "50-60"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "none of the 2 run folder(s)" in err and "a seed in 50-60 (2 complete)" in err
+    assert not (tmp_path / "figures").exists()
+    with pytest.raises(SystemExit) as exit_info:
+        analyze.main([str(runs), "--out", str(tmp_path / ("x" * 256))])
+    assert exit_info.value.code == 2 and "is not writable (File name too long)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    (["--", "--seed", "5"], "--seed after --"), (["--", "--env=cheetah"], "--env=cheetah after --"),
+    (["--", "--out", "elsewhere"], "--out after --"), (["--", "--threads", "2"], "--threads after --"),
+    (["--", "--resume", "x"], "--resume after --"), (["--threads", "0"], "must be an integer in [1, 256]"),
+    (["--seeds", "0-1000000000"], "at most 10000 seeds")], ids=["seed", "env", "out", "threads", "resume",
+                                                                "threads-0", "seeds"])
+def test_plan_refuses_flags_it_sets_itself_and_sizes_it_cannot_hold(tmp_path, capsys, extra, fragment):
+    argv = ["plan", "--env", "point", "--algo", "pearl", "--memory", "long", "--seeds", "0", "--results", str(tmp_path)]
+    if extra[0] == "--seeds":
+        argv = argv[:argv.index("--seeds")] + argv[argv.index("--seeds") + 2:]
+    with pytest.raises(SystemExit) as exit_info:
+        analyze.main(argv + extra)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and fragment in err and "Traceback" not in err, err
+
+
+def test_plan_resumes_a_cell_whose_run_has_a_checkpoint(tmp_path, capsys):
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    make_run(results, "point", "pearl", "long", 0, 0.5, [1] * 5)  # finished in the store
+    unfinished = make_run(runs, "point", "pearl", "short", 0, 0.5, [1] * 5, adaptation=False)
+    (unfinished / "checkpoint.pt").write_bytes(b"a checkpoint")
+    make_run(runs, "point", "pearl", "long", 1, 0.5, [1] * 5, adaptation=False)  # killed before its first checkpoint
+    assert analyze.main(["plan", "--env", "point", "--algo", "pearl", "--memory", "long", "short", "--seeds", "0-1",
+                         "--results", str(results), "--out", str(runs)]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        f"python pearl.py --resume {unfinished} --threads 1",
+        f"python pearl.py --env point --memory long --seed 1 --threads 1 --out {runs}",
+        f"python pearl.py --env point --memory short --seed 1 --threads 1 --out {runs}"]

@@ -1,4 +1,4 @@
-"""Tests for buffers.py (SPEC section 3): the long/short inference window, the RL sampler, FIFO, errors.
+"""Tests for buffers.py: the long/short inference window, the RL sampler, FIFO, errors.
 
 Every test trajectory carries its own provenance inside its arrays: `round` (collection round id),
 `task` (task index), `kind` (1 = inference data, 0 = RL-only) and `serial` (a per-task running index of
@@ -488,3 +488,39 @@ def test_non_integer_task_index_is_rejected(task):
         buf.add_trajectory(task, make_traj(5))
     with pytest.raises(ValueError, match="task index must be an integer"):
         buf.start_collection(task)
+
+
+def test_a_later_trajectory_may_not_lose_precision_to_the_first_ones_dtype():
+    """The first trajectory fixes each array's dtype: a float reward after an int one is refused (it would
+    be truncated); ints into a float array and float64 into float32 are the same kind and allowed."""
+    buf = MultiTaskBuffer(1)
+    buf.add_trajectory(0, dict(make_traj(5), reward=np.arange(5)))  # int rewards
+    with pytest.raises(ValueError, match="'reward' has dtype float64, but this task stores int64"):
+        buf.add_trajectory(0, dict(make_traj(5), reward=np.full(5, 0.5)))
+    buf.add_trajectory(0, dict(make_traj(5), reward=np.arange(5), obs=np.zeros((5, 3))))  # float64 obs into float32
+    assert buf.num_transitions(0) == 10
+
+
+@pytest.mark.parametrize("memory", MEMORY_MODES)
+def test_state_dict_restores_the_buffer_exactly(memory):
+    """A buffer restored from state_dict() holds the same data in the same ring slots: the same generator
+    draws the same batches from both, also after both grow, wrap around (FIFO) and are relabelled."""
+    a, b = MultiTaskBuffer(3, memory=memory, capacity=2500), MultiTaskBuffer(3, memory=memory, capacity=2500)
+    feeder = Feeder(a)
+    for task in range(2):  # task 2 stays empty
+        fill_rounds(a, rounds=5, trajs_per_round=3, T=100, task=task, feeder=feeder)
+    b.load_state_dict(a.state_dict())
+    for buf in (a, b):
+        for task in range(2):
+            buf.start_collection(task)
+            for _ in range(15):  # grows past 2500 transitions: the ring wraps
+                buf.add_trajectory(task, make_traj(100, round_id=9, task=task, start=10_000))
+        buf.relabel(0, lambda trajs: {"reward": trajs["reward"] * 2})
+    for task in range(2):
+        for draw in ("sample_transitions", "sample_context", "sample_trajectories"):
+            batch_a, batch_b = getattr(a, draw)(task, 7, rng(1)), getattr(b, draw)(task, 7, rng(1))
+            for key in batch_a:
+                np.testing.assert_array_equal(batch_a[key], batch_b[key])
+        assert a.num_inference_transitions(task) == b.num_inference_transitions(task)
+    with pytest.raises(ValueError, match="does not fit this buffer"):
+        MultiTaskBuffer(4, memory=memory, capacity=2500).load_state_dict(a.state_dict())

@@ -78,18 +78,39 @@ def test_eval_every_does_not_change_training(algo, tmp_path):
 
 @ALGOS
 @pytest.mark.parametrize("argv, fragments", [
-    (["--seed", "-1"], ["--seed", "must be an integer >= 0"]),
+    (["--seed", "-1"], ["--seed", "must be an integer in [0, 4294967295]"]),
+    (["--seed", "18446744073709551616"], ["--seed", "must be an integer in"]),
+    (["--threads", "2147483648"], ["--threads", "must be an integer in [1, 256]"]),
+    (["--threads", "0"], ["--threads"]),
+    (["--batch-size", "10000000000"], ["--batch-size", "[1, 8192]"]),
+    (["--batch-size", "1e10"], ["--batch-size", "must be an integer, got '1e10'"]),
+    (["--hidden", "10000000"], ["--hidden", "[1, 4096]"]),
+    (["--encoder-hidden", "10000000"], ["--encoder-hidden"]),
+    (["--latent-dim", "1000000000"], ["--latent-dim", "[1, 256]"]),
+    (["--final-runs", "100000000"], ["--final-runs", "[1, 200]"]),
+    (["--eval-episodes", "0"], ["--eval-episodes"]),
+    (["--eval-episodes", "1000000000"], ["--eval-episodes", "[1, 100]"]),
+    (["--checkpoint-every", "0"], ["--checkpoint-every"]),
     (["--buffer-capacity", "100"], ["--buffer-capacity 100 is below one collection round"]),
     (["--meta-batch", "81"], ["--meta-batch 81", "80 train tasks"]),
     (["--tasks-per-iter", "200"], ["--tasks-per-iter 200", "80 train tasks"]),
     (["--env", "moon"], ["--env"]),
     (["--memory", "medium"], ["--memory"]),
     (["--gamma", "1.5"], ["gamma"]),
-], ids=["seed", "capacity", "meta-batch", "tasks-per-iter", "env", "memory", "gamma"])
+], ids=["seed", "seed-2^64", "threads-2^31", "threads-0", "batch-size", "batch-size-1e10", "hidden", "encoder-hidden",
+        "latent-dim", "final-runs", "eval-episodes-0", "eval-episodes-1e9", "checkpoint-every", "capacity",
+        "meta-batch", "tasks-per-iter", "env", "memory", "gamma"])
 def test_bad_arguments_fail_before_any_run_folder(algo, argv, fragments, tmp_path, capsys):
     out = tmp_path / "runs"
     expect_usage_error(algo, argv + ["--out", str(out)], capsys, *fragments)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("algo, flag, limit", [(pearl, "--context-size", 8192), (varibad, "--vae-batch", 4096)],
+                         ids=["pearl", "varibad"])
+def test_sizes_of_one_file_are_bounded_too(algo, flag, limit, tmp_path, capsys):
+    expect_usage_error(algo, [flag, "10000000000", "--out", str(tmp_path / "runs")], capsys, flag, f"[1, {limit}]")
+    assert not (tmp_path / "runs").exists()
 
 
 @ALGOS
@@ -108,6 +129,7 @@ def test_bad_out_folders_are_rejected(algo, tmp_path, capsys):
         unwritable.mkdir(mode=0o555)
         unwritable = unwritable / "runs"
     expect_usage_error(algo, ["--out", str(unwritable)], capsys, "is not writable")
+    expect_usage_error(algo, ["--out", str(tmp_path / ("x" * 256))], capsys, "is not writable (File name too long)")
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["a_file", "dangling"] + (["read_only"] * (os.geteuid() != 0)))
 
 
@@ -139,8 +161,14 @@ def test_eval_only_rejects_files_that_are_not_checkpoints(algo, checkpoints, tmp
     del partial["config"]["hidden"]
     torch.save(partial, tmp_path / "partial.pt")
     expect_usage_error(algo, ["--eval-only", str(tmp_path / "partial.pt")], capsys, "lacks hidden")
-    for key, value, fragment in [("hidden", 32, "does not match the network"), ("latent_dim", "5", "does not match"),
-                                 ("alpha", 0.0, "does not match"), ("env", "moon", "has env 'moon'")]:
+    expect_usage_error(algo, ["--eval-only", str(tmp_path / ("x" * 256))], capsys, "not usable (File name too long)")
+    for key, value, fragment in [("hidden", 32, "does not match the network"),
+                                 ("latent_dim", "5", "latent_dim = '5' is not a value --latent-dim takes"),
+                                 ("alpha", 0.0, "alpha = 0.0 is not a value"), ("env", "moon", "env = 'moon'"),
+                                 ("eval_episodes", 0, "eval_episodes = 0"), ("seed", -1, "seed = -1"),
+                                 ("eval_episodes", 10**9, "eval_episodes = 1000000000"),
+                                 ("episodes_per_task" if algo is varibad else "prior_episodes", "2", "= '2'"),
+                                 ("autotune", 1, "autotune = 1"), ("meta_batch", 81, "80 train tasks")]:
         edited = torch.load(checkpoints[algo], weights_only=True)
         edited["config"][key] = value
         torch.save(edited, tmp_path / "edited.pt")
@@ -176,6 +204,8 @@ def test_help_shows_defaults_and_the_per_env_table(algo, capsys):
         algo.main(["--help"])
     text = capsys.readouterr().out
     assert "(default: 0.005)" in text and "per-env defaults" in text and "cheetah" in text
+    assert "run seed (tune on >= 100; study seeds 0-4) (default: 0)" in " ".join(text.split())  # 0 is shown too
+    assert "torch CPU threads" in text and "(default: 1)" in text
     assert "short-all" in text
     parser, _ = algo.parse_args([])  # every flag has a help string
     assert all(action.help for action in parser._actions), [a.dest for a in parser._actions if not a.help]

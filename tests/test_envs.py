@@ -1,4 +1,4 @@
-"""Tests for envs.py (SPEC section 2): reward formulas at hand-placed states, horizons, spaces, task sets."""
+"""Tests for envs.py: reward formulas at hand-placed states, horizons, spaces, task sets."""
 
 import hashlib
 import json
@@ -469,7 +469,7 @@ def test_step_wrong_action_shape(any_env):
 
 
 # ---------------------------------------------------------------------------------------------
-# Input checks, seeds, the test-env set and the episode metrics (SPEC section 6)
+# Input checks, seeds, the test-env set and the episode metrics
 # ---------------------------------------------------------------------------------------------
 
 

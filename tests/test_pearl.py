@@ -141,7 +141,7 @@ def test_per_env_defaults_apply_where_no_flag_is_given():
 
 
 def test_spec_name_updates_per_iter_sets_the_same_setting():
-    """SPEC section 4 calls PEARL's gradient steps `updates_per_iter`; both spellings set one value."""
+    """PEARL's gradient steps have a second, shorter flag `--updates-per-iter`; both spellings set one value."""
     _, spec_name = pearl.parse_args(["--env", "point", "--updates-per-iter", "7"])
     _, long_name = pearl.parse_args(["--env", "point", "--rl-updates-per-iter", "7"])
     assert spec_name.rl_updates_per_iter == long_name.rl_updates_per_iter == 7

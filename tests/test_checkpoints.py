@@ -1,0 +1,209 @@
+"""Both algorithm files: checkpoints, --resume, Ctrl-C / SIGTERM and a full disk.
+
+A run killed between two checkpoints and resumed is identical to the same run left alone (every
+progress.csv column but the wall time, every adaptation.npz array); a finished run extended from N to M
+iterations equals a straight M-iteration run; signals and failed writes end with one line.
+"""
+
+import csv
+import inspect
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import pearl  # noqa: E402
+import varibad  # noqa: E402
+
+# Small enough for seconds, large enough that one iteration outlasts the polling below.
+SMALL = {
+    pearl: ["--rl-updates-per-iter", "20", "--tasks-per-iter", "2", "--meta-batch", "2", "--batch-size", "16",
+            "--context-size", "16", "--hidden", "16", "--encoder-hidden", "16", "--initial-episodes", "1"],
+    varibad: ["--rl-updates-per-iter", "20", "--vae-updates-per-iter", "4", "--tasks-per-iter", "4",
+              "--meta-batch", "2", "--batch-size", "16", "--vae-batch", "4", "--elbo-terms", "4", "--hidden", "16",
+              "--encoder-hidden", "16"],
+}
+ALGOS = pytest.mark.parametrize("algo", [pearl, varibad], ids=["pearl", "varibad"])
+
+
+def argv(algo, out, iterations, *extra):
+    return SMALL[algo] + ["--env", "point", "--iterations", str(iterations), "--eval-every", "2", "--final-runs", "1",
+                          "--checkpoint-every", "3", "--threads", "1", "--out", str(out), *extra]
+
+
+def read_progress(run_dir):
+    with open(run_dir / "progress.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def assert_same_npz(path_a, path_b):
+    with np.load(path_a) as a, np.load(path_b) as b:
+        assert sorted(a.files) == sorted(b.files)
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def assert_same_run(a, b):
+    """Every progress.csv column but the wall time, and every adaptation.npz array, are identical."""
+    rows_a, rows_b = read_progress(a), read_progress(b)
+    assert [r["iteration"] for r in rows_b] == [str(i) for i in range(len(rows_a))]  # no row twice, none missing
+    assert list(rows_a[0]) == list(rows_b[0])
+    for row_a, row_b in zip(rows_a, rows_b):
+        assert {k: v for k, v in row_a.items() if k != "wall_time_s"} == {k: v for k, v in row_b.items() if k != "wall_time_s"}
+    assert_same_npz(a / "adaptation.npz", b / "adaptation.npz")
+
+
+def start(algo, *args):
+    return subprocess.Popen([sys.executable, str(ROOT / f"{algo.__name__}.py"), *args], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_rows(process, out, n, timeout=300):
+    """Poll until the run's progress.csv has n rows (it is rewritten atomically, so it always parses)."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        folders = list(out.glob("*/progress.csv"))
+        if folders and len(read_progress(folders[0].parent)) >= n:
+            return folders[0].parent
+        assert process.poll() is None, process.stderr.read()
+        time.sleep(0.01)
+    raise AssertionError(f"no {n} rows after {timeout} s")
+
+
+@ALGOS
+def test_a_run_killed_between_checkpoints_resumes_to_the_same_numbers(algo, tmp_path):
+    straight = algo.main(argv(algo, tmp_path / "straight", 8))
+    process = start(algo, *argv(algo, tmp_path / "killed", 8))
+    run_dir = wait_for_rows(process, tmp_path / "killed", 5)  # checkpoint after 3 rows, the next after 6
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=60)
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    rows_at_kill = len(read_progress(run_dir))
+    assert checkpoint["loop"]["iteration"] == 3 and rows_at_kill in (5, 6), rows_at_kill
+    assert not (run_dir / "adaptation.npz").exists() and not list(run_dir.glob(".*.tmp"))
+
+    resumed = algo.main(["--resume", str(run_dir), "--threads", "1"])
+    assert resumed == run_dir
+    assert_same_run(straight, resumed)
+    assert (run_dir / "model.pt").is_file()
+
+
+@ALGOS
+def test_extending_a_finished_run_equals_a_longer_run(algo, tmp_path):
+    short, long = algo.main(argv(algo, tmp_path, 4)), algo.main(argv(algo, tmp_path, 6))
+    extended = algo.main(argv(algo, tmp_path / "copy", 4))
+    assert algo.main(["--resume", str(extended), "--iterations", "6"]) == extended
+    assert_same_run(long, extended)
+    assert_same_npz(short / "adaptation.npz", extended / "adaptation_iter4.npz")  # its 4-iteration final test is kept
+    assert (extended / "model_iter4.pt").is_file() and (extended / "model.pt").is_file()
+
+
+@ALGOS
+def test_resume_takes_only_threads_device_and_a_larger_iterations(algo, tmp_path, capsys):
+    run_dir = algo.main(argv(algo, tmp_path, 2))
+    for extra, fragment in [(["--seed", "3"], "--seed would be ignored"), (["--lr", "0.1", "--env", "ant"], "--env, --lr"),
+                            (["--iterations", "1"], "below the run's 2"), ([], "is finished"),
+                            (["--eval-only", str(run_dir / "model.pt")], "exclude each other")]:
+        with pytest.raises(SystemExit) as stop:
+            algo.main(["--resume", str(run_dir), *extra])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and fragment in err and "Traceback" not in err, err
+    (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit) as stop:
+        algo.main(["--resume", str(run_dir), "--iterations", "3"])
+    assert stop.value.code == 2 and "not a readable checkpoint" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        algo.main(["--resume", str(tmp_path / "nowhere")])
+    assert stop.value.code == 2 and "does not exist" in capsys.readouterr().err
+
+
+@ALGOS
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
+def test_signals_end_with_one_line_naming_the_resume_command(algo, signum, code, tmp_path):
+    process = start(algo, *argv(algo, tmp_path, 40))
+    run_dir = wait_for_rows(process, tmp_path, 4)  # after the first checkpoint (3 rows)
+    process.send_signal(signum)
+    err = process.communicate(timeout=120)[1]
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert process.returncode == code, err
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith(f"interrupted by {signal.Signals(signum).name}; stopped after ")
+    assert f"last checkpoint after 3; resume with: python {algo.__name__}.py --resume {run_dir}" in lines[0]
+
+
+def test_a_signal_before_the_first_checkpoint_says_to_start_again(tmp_path):
+    process = start(pearl, *argv(pearl, tmp_path, 40, "--checkpoint-every", "100"))
+    wait_for_rows(process, tmp_path, 1)
+    process.send_signal(signal.SIGTERM)
+    err = process.communicate(timeout=120)[1]
+    assert process.returncode == 143 and "no checkpoint yet (the first comes after 100): start the run again" in err
+
+
+@ALGOS
+def test_a_full_disk_leaves_the_last_checkpoint_usable(algo, tmp_path, capsys):
+    """/dev/full answers every write with ENOSPC: the final test's temporary file is pointed at it."""
+    run_dir = algo.main(argv(algo, tmp_path / "full", 2))
+    (run_dir / ".adaptation.npz.tmp").symlink_to("/dev/full")
+    with pytest.raises(SystemExit) as stop:
+        algo.main(["--resume", str(run_dir), "--iterations", "3"])
+    err_lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert stop.value.code == 1 and len(err_lines) == 1, err_lines
+    assert err_lines[0].startswith(f"error: no space left on the device writing {run_dir / 'adaptation.npz'}; ")
+    assert "resume with" in err_lines[0]
+    assert not (run_dir / "adaptation.npz").exists() and not (run_dir / "model.pt").exists()
+    assert not (run_dir / ".adaptation.npz.tmp").exists(), "the temporary file is removed"
+    assert algo.main(["--resume", str(run_dir)]) == run_dir  # the final test from the last checkpoint
+    assert_same_run(algo.main(argv(algo, tmp_path / "straight", 3)), run_dir)
+
+
+@ALGOS
+def test_a_divergent_run_stops_before_it_evaluates(algo, tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        algo.main(argv(algo, tmp_path, 2, "--lr", "1e30", "--eval-every", "1"))
+    message = str(stop.value.code)
+    assert message.startswith("error: non-finite ") and "at iteration 0; stopping" in message
+    run_dir = next(tmp_path.iterdir())
+    rows = read_progress(run_dir)
+    assert len(rows) == 1 and "eval_return_ep1" not in rows[0]  # logged, but not evaluated
+
+
+@ALGOS
+def test_eval_only_out_writes_a_run_folder_that_analyze_reads(algo, tmp_path):
+    import analyze
+
+    run_dir = algo.main(argv(algo, tmp_path / "train", 2))
+    result = algo.main(["--eval-only", str(run_dir / "checkpoint.pt"), "--out", str(tmp_path / "retest"),
+                        "--final-runs", "2"])
+    (retest,) = (tmp_path / "retest").iterdir()
+    assert read_progress(retest) == read_progress(run_dir)
+    (loaded,), skipped = analyze.load_runs(tmp_path / "retest")
+    assert not skipped and loaded["adaptation"]["returns"].shape == (20, 2, 5)
+    np.testing.assert_array_equal(loaded["adaptation"]["returns"], result["returns"])
+
+
+def test_the_shared_plumbing_is_identical_in_both_files():
+    """Everything after the plumbing banner is the same text in pearl.py and varibad.py."""
+    banner = "# ============================================================================= plumbing"
+    tails = [(ROOT / name).read_text().split(banner) for name in ("pearl.py", "varibad.py")]
+    assert all(len(parts) == 2 for parts in tails)
+    assert tails[0][1] == tails[1][1]
+    for name in ("write_atomically", "save_checkpoint", "start_run", "recorded_run"):
+        assert inspect.getsource(getattr(pearl, name)) == inspect.getsource(getattr(varibad, name))
+
+
+def test_checkpoint_holds_every_generator_and_loads_safely(tmp_path):
+    run_dir = pearl.main(argv(pearl, tmp_path, 2))
+    checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert set(checkpoint) == {"algo", "config", "model", "loop", "optimizers", "buffer", "rng"}
+    assert set(checkpoint["rng"]) == {"numpy", "torch", "cuda", "envs"} and len(checkpoint["rng"]["envs"]) == 2
+    assert set(checkpoint["optimizers"]) == {"critic_and_encoder", "actor", "alpha"}
+    assert checkpoint["loop"]["iteration"] == checkpoint["loop"]["checkpoint"] == 2 and len(checkpoint["loop"]["rows"]) == 2
+    assert not [p for p in os.listdir(run_dir) if p.endswith(".tmp")]
