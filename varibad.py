@@ -798,7 +798,7 @@ def clock_start(loop):
 def resume_hint(loop, args):
     where = f"stopped after {loop['iteration']} of {args.iterations} iterations; "
     if not loop["checkpoint"]:
-        return where + f"no checkpoint yet (the first comes after {args.checkpoint_every}): start the run again"
+        return where + f"no checkpoint written (one every {args.checkpoint_every} iterations): start the run again"
     return (where + f"last checkpoint after {loop['checkpoint']}; resume with: "
             f"python {ALGO}.py --resume {shlex.quote(loop['run_dir'])}")
 

@@ -144,7 +144,7 @@ def test_a_signal_before_the_first_checkpoint_says_to_start_again(tmp_path):
     wait_for_rows(process, tmp_path, 1)
     process.send_signal(signal.SIGTERM)
     err = process.communicate(timeout=120)[1]
-    assert process.returncode == 143 and "no checkpoint yet (the first comes after 100): start the run again" in err
+    assert process.returncode == 143 and "no checkpoint written (one every 100 iterations): start the run again" in err
 
 
 @ALGOS
