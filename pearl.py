@@ -74,6 +74,8 @@ def parse_args(argv=None):
     p.add_argument("--autotune", action="store_true", help="learn alpha towards entropy -act_dim")
     p.add_argument("--kl-lambda", type=float, help="weight of KL(q(z|c) || N(0, I)) in the loss (per-env default)")
     p.add_argument("--dense-critic", action="store_true", help="critic learns from the dense reward (oyster)")
+    p.add_argument("--oracle", action="store_true", help="the ceiling: policy and critics see the task's true "
+                   "parameters (goal xy, target velocity) in place of z; no encoder is trained")
     # Data collection and updates, per iteration
     p.add_argument("--initial-episodes", type=int_in(1, 1000), default=2, help="prior episodes per train task, iter 0")
     p.add_argument("--tasks-per-iter", type=int_in(1, 1000),
@@ -113,6 +115,9 @@ def check_args(p, args):
                 f"({one_round} transitions): the round would evict its own data")
     if not 0 < args.gamma <= 1 or not 0 < args.tau <= 1 or not 0 <= args.kl_lambda < math.inf:
         p.error("need 0 < gamma <= 1, 0 < tau <= 1 and kl-lambda >= 0")
+    if args.oracle and args.latent_dim < env.train_tasks.shape[1]:
+        p.error(f"--oracle puts the {env.train_tasks.shape[1]} task parameters of {args.env} in z: "
+                f"--latent-dim must be >= {env.train_tasks.shape[1]}")
 
 
 # ----------------------------------------------------------------------------- networks
@@ -216,18 +221,22 @@ def stack_contexts(contexts, device):
 
 
 # ----------------------------------------------------------------------------- losses
-def sac_update(agent, optimizers, buffer, args, rng, target_entropy):
-    """One gradient step on a meta-batch of train tasks; returns the losses as floats."""
+def sac_update(agent, optimizers, buffer, args, rng, target_entropy, train_tasks=None):
+    """One gradient step on a meta-batch of train tasks; returns the losses as floats. `train_tasks`, the
+    task parameters, is only read with --oracle."""
     tasks = rng.choice(len(buffer.tasks), size=args.meta_batch, replace=False)
-    context = stack_contexts([buffer.sample_context(t, args.context_size, rng) for t in tasks], args.device)
+    if not args.oracle:
+        context = stack_contexts([buffer.sample_context(t, args.context_size, rng) for t in tasks], args.device)
     rl = [buffer.sample_transitions(t, args.batch_size, rng) for t in tasks]
     rl = as_tensors({k: np.concatenate([b[k] for b in rl]) for k in rl[0]}, args.device)
     reward = args.reward_scale * (rl["dense_reward"] if args.dense_critic else rl["reward"])
 
-    # Posterior over z per task, one sample per task shared by all of that task's RL transitions.
-    mu, var = agent.encoder(context)
-    z = sample_z(mu, var).repeat_interleave(args.batch_size, dim=0)
-    kl = kl_to_standard_normal(mu, var).sum()  # summed over the meta-batch's tasks, as in oyster
+    if args.oracle:  # the ceiling: the true task parameters stand in for z, and nothing trains the encoder
+        z, kl = oracle_z(train_tasks[tasks], args).repeat_interleave(args.batch_size, dim=0), torch.zeros(())
+    else:  # posterior over z per task, one sample per task shared by all of that task's RL transitions
+        mu, var = agent.encoder(context)
+        z = sample_z(mu, var).repeat_interleave(args.batch_size, dim=0)
+        kl = kl_to_standard_normal(mu, var).sum()  # summed over the meta-batch's tasks, as in oyster
     alpha = agent.log_alpha.exp().detach()
 
     # Critic + encoder: soft Bellman error (the encoder learns through Q, PEARL eq. 2) plus the KL.
@@ -301,23 +310,39 @@ def prior(n, latent_dim, device):
     return torch.zeros(n, latent_dim, device=device), torch.ones(n, latent_dim, device=device)
 
 
+def oracle_z(task_parameters, args):
+    """--oracle: the tasks' true parameters (goal xy, target velocity) in z's place, zero-padded to its size."""
+    task_parameters = torch.as_tensor(np.asarray(task_parameters), dtype=torch.float32, device=args.device)
+    return F.pad(task_parameters, (0, args.latent_dim - task_parameters.shape[1]))
+
+
+def collection_z(agent, envs, tasks, buffer, source, args, rng):
+    """z for one collection episode per task: from the prior, from the posterior of the task's inference
+    window, or (--oracle) the task's true parameters."""
+    if args.oracle:
+        return oracle_z([env.task for env in envs], args)
+    mu, var = prior(len(tasks), args.latent_dim, args.device)
+    # Posterior episodes infer z from the task's window. Where the window is still empty (short memory
+    # right after start_collection, with no prior episodes) the episode uses z ~ prior instead; oyster
+    # starts the first episode of every collection phase from the prior (README, "Where we differ").
+    if source == "posterior":
+        ready = [i for i, task in enumerate(tasks) if buffer.num_inference_transitions(task) > 0]
+        if ready:
+            contexts = [buffer.sample_context(tasks[i], args.context_size, rng) for i in ready]
+            with torch.no_grad():
+                mu[ready], var[ready] = agent.encoder(stack_contexts(contexts, args.device))
+    return sample_z(mu, var)
+
+
 def collect(agent, envs, tasks, buffer, phases, args, rng):
     """Data for `tasks` (one env each), one episode per phase: ("prior" | "posterior", for_inference)."""
+    envs = envs[:len(tasks)]
     for env, task in zip(envs, tasks):
         env.set_task(env.train_tasks[task])
         buffer.start_collection(task)  # the memory acts here: short memory forgets the task's older context
     for source, for_inference in phases:
-        mu, var = prior(len(tasks), args.latent_dim, args.device)
-        # Posterior episodes infer z from the task's window. Where the window is still empty (short memory
-        # right after start_collection, with no prior episodes) the episode uses z ~ prior instead; oyster
-        # starts the first episode of every collection phase from the prior (README, "Where we differ").
-        if source == "posterior":
-            ready = [i for i, task in enumerate(tasks) if buffer.num_inference_transitions(task) > 0]
-            if ready:
-                contexts = [buffer.sample_context(tasks[i], args.context_size, rng) for i in ready]
-                with torch.no_grad():
-                    mu[ready], var[ready] = agent.encoder(stack_contexts(contexts, args.device))
-        episode = run_episode(agent, envs[:len(tasks)], sample_z(mu, var), deterministic=False, device=args.device)
+        z = collection_z(agent, envs, tasks, buffer, source, args, rng)
+        episode = run_episode(agent, envs, z, deterministic=False, device=args.device)
         for i, task in enumerate(tasks):
             buffer.add_trajectory(task, transitions(episode, i), for_inference=for_inference)
     return len(tasks) * len(phases) * envs[0].max_episode_steps
@@ -325,14 +350,16 @@ def collect(agent, envs, tasks, buffer, phases, args, rng):
 
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def adaptation_test(agent, test_envs, runs, num_episodes, device, generator):
-    """Meta-test: episode 1 with z ~ prior, then z ~ posterior of all transitions so far.
+def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, oracle_latents=None):
+    """Meta-test: episode 1 with z ~ prior, then z ~ posterior of all transitions so far (with --oracle,
+    `oracle_latents`: the true task parameters in every episode, stored as the latents).
 
     `test_envs` holds tasks x runs envs (task-major, envs.make_test_envs); all runs are batched."""
     mu, var = prior(len(test_envs), agent.encoder.latent_dim, device)
     context, episodes = [], []
     for _ in range(num_episodes):
-        episode = run_episode(agent, test_envs, sample_z(mu, var, generator), deterministic=True, device=device)
+        z = sample_z(mu, var, generator) if oracle_latents is None else oracle_latents
+        episode = run_episode(agent, test_envs, z, deterministic=True, device=device)
         context.append(context_tensor(episode, device))
         mu, var = agent.encoder(torch.cat(context, dim=1))
         episodes.append(dict(test_envs[0].episode_metrics(episode), returns=episode["reward"].sum(1),
@@ -340,7 +367,7 @@ def adaptation_test(agent, test_envs, runs, num_episodes, device, generator):
     shape = (len(test_envs) // runs, runs, num_episodes)  # [tasks, runs, episodes]
     result = {key: np.stack([e[key] for e in episodes], 1).reshape(shape + episodes[0][key].shape[1:])
               for key in episodes[0]}
-    result["latents"] = mu.cpu().numpy().reshape(shape[0], runs, -1)
+    result["latents"] = (mu if oracle_latents is None else oracle_latents).cpu().numpy().reshape(shape[0], runs, -1)
     return result
 
 
@@ -348,7 +375,8 @@ def evaluate(agent, args, purpose, runs):
     """The adaptation test on fresh test envs with its own seeds and z-noise (never the training RNG)."""
     test_envs = make_test_envs(args.env, args.seed, purpose, runs)
     generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream="agent"))
-    result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device, generator)
+    oracle_latents = oracle_z([env.task for env in test_envs], args) if args.oracle else None
+    result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device, generator, oracle_latents)
     result["tasks"] = test_envs[0].test_tasks
     return result
 
@@ -399,7 +427,7 @@ def main(argv=None):
             tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
             loop["env_steps"] += collect(agent, envs, tasks, buffer, phases, args, rng)
 
-            losses = mean_losses([sac_update(agent, optimizers, buffer, args, rng, target_entropy)
+            losses = mean_losses([sac_update(agent, optimizers, buffer, args, rng, target_entropy, train_tasks)
                                   for _ in range(args.rl_updates_per_iter)])
             loop["updates"] += args.rl_updates_per_iter
             row = dict(iteration=iteration, env_steps=loop["env_steps"], updates=loop["updates"],
@@ -417,9 +445,9 @@ def main(argv=None):
 
 
 # ============================================================================= plumbing
-# Everything below is the same in pearl.py and varibad.py (tests/test_cli.py checks it) and is not part
-# of the algorithm: argument types, run folders, files written atomically, checkpoints and resume,
-# Ctrl-C / SIGTERM, the progress log and --eval-only. A first reading can stop here.
+# Everything below is the same in pearl.py and varibad.py (tests/test_checkpoints.py checks it) and is
+# not part of the algorithm: argument types, run folders, files written atomically, checkpoints and
+# resume, Ctrl-C / SIGTERM, the progress log and --eval-only. A first reading can stop here.
 RESUME_FLAGS = ("resume", "threads", "device", "iterations")  # what --resume takes from the command line
 EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads", "out")  # and --eval-only
 

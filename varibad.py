@@ -453,9 +453,9 @@ def main(argv=None):
 
 
 # ============================================================================= plumbing
-# Everything below is the same in pearl.py and varibad.py (tests/test_cli.py checks it) and is not part
-# of the algorithm: argument types, run folders, files written atomically, checkpoints and resume,
-# Ctrl-C / SIGTERM, the progress log and --eval-only. A first reading can stop here.
+# Everything below is the same in pearl.py and varibad.py (tests/test_checkpoints.py checks it) and is
+# not part of the algorithm: argument types, run folders, files written atomically, checkpoints and
+# resume, Ctrl-C / SIGTERM, the progress log and --eval-only. A first reading can stop here.
 RESUME_FLAGS = ("resume", "threads", "device", "iterations")  # what --resume takes from the command line
 EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads", "out")  # and --eval-only
 

@@ -186,3 +186,25 @@ def test_nan_loss_stops_the_run_and_keeps_the_folder(tmp_path, monkeypatch, caps
     assert "non-finite q_loss at iteration 0" in str(exit_info.value.code)
     run_dir = next(tmp_path.iterdir())
     assert len(read_progress(run_dir)) == 1 and (run_dir / "config.json").is_file()
+
+
+def test_oracle_feeds_the_true_task_and_trains_no_encoder(tmp_path):
+    """--oracle: z is the task's parameters, zero-padded (the final test stores it as the latents), the KL
+    term is 0 and the encoder keeps its initial weights."""
+    run_dir = pearl.main(TINY + ["--env", "point", "--oracle", "--out", str(tmp_path)])
+    result = np.load(run_dir / "adaptation.npz")
+    np.testing.assert_allclose(result["latents"][..., :2], np.repeat(result["tasks"][:, None], 2, axis=1), rtol=1e-6)
+    assert np.all(result["latents"][..., 2:] == 0)
+    assert all(float(row["kl"]) == 0 for row in read_progress(run_dir))
+    model = torch.load(run_dir / "model.pt", weights_only=True)
+    torch.manual_seed(0)  # the training run's seed: the same initial encoder
+    _, args = pearl.parse_args(TINY + ["--env", "point"])
+    initial = pearl.Agent(2, 2, args).encoder.state_dict()
+    for key, value in initial.items():
+        torch.testing.assert_close(model["model"][f"encoder.{key}"], value)
+
+
+def test_oracle_needs_room_for_the_task_parameters(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        pearl.parse_args(["--env", "point", "--oracle", "--latent-dim", "1"])
+    assert exit_info.value.code == 2 and "--latent-dim must be >= 2" in capsys.readouterr().err
