@@ -731,6 +731,7 @@ def start_run(p, args, argv, checkpoint, loop, trained):
     write_atomically(run_dir / "config.json", json.dumps(config, indent=2).encode())
     write_atomically(run_dir / "progress.csv", progress_bytes(loop["rows"]))
     if (run_dir / "adaptation.npz").exists():  # extending a finished run: keep its final test and model
+        save_checkpoint(run_dir, args, loop, trained)  # first, so that a stop from here on resumes the extension
         os.replace(run_dir / "adaptation.npz", run_dir / f"adaptation_iter{loop['iteration']}.npz")
         with contextlib.suppress(FileNotFoundError):
             os.replace(run_dir / "model.pt", run_dir / f"model_iter{loop['iteration']}.pt")
