@@ -83,6 +83,9 @@ def seeds(n):
 def group_label(key, width=None):
     _, algo, memory, setting = key
     label = f"{algo} / {memory}" + (f" / {setting}" if setting else "")
+    if is_oracle(key):
+        rest = " ".join(part for part in setting.split() if part != "oracle=True")
+        label = f"oracle ceiling ({algo} / {memory}{' / ' + rest if rest else ''})"
     return textwrap.fill(label, width, subsequent_indent="    ") if width else label
 
 
@@ -96,8 +99,15 @@ def figure_legend(fig, axes):
         fig.legend(entries.values(), entries.keys(), loc="outside lower center", fontsize=7, ncols=1 + (len(entries) > 4))
 
 
+def is_oracle(key):
+    """A group of `pearl.py --oracle` runs: the ceiling, which knows the task instead of inferring it."""
+    return "oracle=True" in key[3].split()
+
+
 def style(key, groups):
     env, algo, memory, setting = key
+    if is_oracle(key):  # one look for the ceiling, whatever its memory
+        return dict(color="black", linestyle=":", marker="*")
     settings = sorted({k[3] for k in groups if k[:3] == (env, algo, memory)})
     return dict(color=MEMORY_COLOURS.get(memory, "tab:gray"), linestyle=ALGO_LINES.get(algo, ":"),
                 marker=SETTING_MARKERS[settings.index(setting) % len(SETTING_MARKERS)])
@@ -375,8 +385,8 @@ def latent_order(latents, tasks, env, neighbours=10):
 
 
 def plot_tsne(groups, out):
-    for env, algo in sorted({key[:2] for key in groups}):
-        members = [key for key in groups if key[:2] == (env, algo)]
+    for env, algo in sorted({key[:2] for key in groups if not is_oracle(key)}):
+        members = [key for key in groups if key[:2] == (env, algo) and not is_oracle(key)]  # the oracle infers nothing
         fig, axes = plt.subplots(1, len(members), figsize=(4.6 * len(members), 4.2), squeeze=False,
                                  layout="constrained")
         for ax, key in zip(axes[0], members):

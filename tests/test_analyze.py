@@ -464,3 +464,20 @@ def test_plan_resumes_a_cell_whose_run_has_a_checkpoint(tmp_path, capsys):
         f"python pearl.py --resume {unfinished} --threads 1",
         f"python pearl.py --env point --memory long --seed 1 --threads 1 --out {runs}",
         f"python pearl.py --env point --memory short --seed 1 --threads 1 --out {runs}"]
+
+
+def test_oracle_runs_are_the_ceiling_and_stay_out_of_the_tsne(tmp_path, capsys, monkeypatch):
+    runs = tmp_path / "runs"
+    for seed in (0, 1):
+        make_run(runs, "point", "pearl", "short", seed, 0.4, [1] * 5, oracle=False)
+        make_run(runs, "point", "pearl", "short", seed, 1.0, [9] * 5, oracle=True)
+    embedded = []
+    monkeypatch.setattr(analyze, "latent_order", lambda latents, tasks, env: embedded.append(latents.shape) or 0.5)
+    assert analyze.main([str(runs), "--out", str(tmp_path / "figures")]) == 0
+    summary = (tmp_path / "figures" / "summary.md").read_text(encoding="utf-8")
+    assert "oracle=True" in summary  # its own group, with its own rows
+    key = ("point", "pearl", "short", "oracle=True")
+    assert analyze.is_oracle(key) and analyze.group_label(key) == "oracle ceiling (pearl / short)"
+    assert analyze.style(key, {key: []})["color"] == "black"
+    tsne_panels = len(embedded) - 4  # latent_order also fills the per-run table: 4 runs
+    assert tsne_panels == 1, embedded  # the t-SNE shows the inferring group only
