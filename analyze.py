@@ -43,6 +43,7 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt
 import matplotlib.ticker
 import numpy as np
+from scipy import stats  # installed with scikit-learn: the t tests and their confidence intervals
 from sklearn.manifold import TSNE
 from threadpoolctl import threadpool_limits  # a scikit-learn dependency
 
@@ -559,6 +560,159 @@ def per_run_table(env, members, episodes):
                     "with --threads 1 about the CPU time).", ""]
 
 
+# ----------------------------------------------------------------------------- verdicts
+# One protocol for every finding of the paper. A cell's value per seed is a metric's mean over the test
+# tasks, runs and the finding's episodes. Two cells are compared by the difference of their means: paired
+# by seed when both are runs of one algorithm (long and short runs of a seed share the initial networks
+# and the env seeds; only the seeds both cells have count), Welch's unpaired t test between algorithms,
+# with scipy's 95% t interval. One labelling rule:
+#   a claim of an effect ("a beats b") is supported when the interval excludes 0 in the claimed direction,
+#   contradicted when it excludes 0 in the other, else inconclusive;
+#   a claim of no effect is supported when the interval lies inside +-margin, else contradicted when it
+#   excludes 0, else inconclusive.
+CONFIDENCE = 0.95
+# The no-effect margins, declared before looking at the differences: a tenth of the success scale; a tenth
+# of the ant's 1.0 distance from start to goal; for the cheetah's return, 20 = 0.1 per step of the
+# 200-step episode, a tenth of the velocity band's bonus and about 4% of the range from a policy that
+# stands still (-290 on average over the test tasks) to one that holds the band all episode (at most +200).
+MARGINS = {"success": 0.1, "final_distance": 0.1, "returns": 20.0}
+LOWER_IS_BETTER = {"final_distance", "speed_error"}
+METRIC_NAMES = {"success": "success", "returns": "return", "final_distance": "final distance",
+                "latent_order": "latent order"}
+ALL_EPISODES, AFTER_THE_FIRST = (1, 2, 3, 4, 5), (2, 3, 4, 5)
+# (finding, env, metric, episodes, cell a, cell b, claim): a cell is (algo, memory, setting as named by
+# group_runs, "" for the defaults); claim ">" = a is better than b, "=" = no effect.
+FINDINGS = [
+    ("1. PEARL and VariBAD reach similar returns; VariBAD is far ahead on the point robot (Fig. 4)", [
+        ("point", "success", ALL_EPISODES, ("varibad", "long", ""), ("pearl", "long", ""), ">"),
+        ("cheetah", "returns", ALL_EPISODES, ("varibad", "long", ""), ("pearl", "long", ""), "="),
+        ("ant", "final_distance", (2,), ("varibad", "long", ""), ("pearl", "long", ""), "=")]),
+    ("2. PEARL is sensitive to memory: short memory beats long (Fig. 5, 8-9)", [
+        ("point", "success", ALL_EPISODES, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
+        ("cheetah", "returns", ALL_EPISODES, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
+        ("ant", "final_distance", (2,), ("pearl", "short", ""), ("pearl", "long", ""), ">")]),
+    ("3. VariBAD is robust to memory (Fig. 5, 8, 10)", [
+        ("point", "success", ALL_EPISODES, ("varibad", "short", ""), ("varibad", "long", ""), "="),
+        ("point", "success", ALL_EPISODES, ("varibad", "short", "initial_rollouts=5 rollouts_per_task=5"),
+         ("varibad", "long", "initial_rollouts=5 rollouts_per_task=5"), "="),
+        ("cheetah", "returns", ALL_EPISODES, ("varibad", "short", ""), ("varibad", "long", ""), "="),
+        ("ant", "final_distance", (2,), ("varibad", "short", ""), ("varibad", "long", ""), "=")]),
+    ("4. VariBAD adapts from the first episode, PEARL's first episode explores (Fig. 8)", [
+        ("point", "success", (1,), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
+        ("cheetah", "returns", (1,), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
+        ("ant", "final_distance", (1,), ("varibad", "long", ""), ("pearl", "long", ""), ">")]),
+    ("5. Long memory keeps PEARL from adapting in navigation: short reaches the goal after episode 1 (Fig. 9)", [
+        ("point", "success", AFTER_THE_FIRST, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
+        ("ant", "success", AFTER_THE_FIRST, ("pearl", "short", ""), ("pearl", "long", ""), ">")]),
+    ("6. t-SNE: VariBAD's latents order the tasks better than PEARL's (Fig. 6-7)", [
+        ("point", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
+        ("cheetah", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
+        ("ant", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">")]),
+    ("7. VariBAD with short memory explores better on the point robot (Fig. 8)", [
+        ("point", "success", (1,), ("varibad", "short", ""), ("varibad", "long", ""), ">")]),
+]
+
+
+def seed_values(runs, env, metric, episodes):
+    """{seed: the metric's mean over tasks, runs and `episodes` (1-based)} for each run of a cell."""
+    if metric == "latent_order":
+        return {run["seed"]: latent_order(run["adaptation"]["latents"], run["adaptation"]["tasks"], env)
+                for run in runs}
+    return {run["seed"]: float(run["adaptation"][metric][..., [k - 1 for k in episodes]].mean()) for run in runs}
+
+
+def difference_interval(a, b, paired):
+    """The difference of means a - b and its CONFIDENCE t interval (scipy: ttest_rel / Welch's ttest_ind)."""
+    test = stats.ttest_rel(a, b) if paired else stats.ttest_ind(a, b, equal_var=False)
+    interval = test.confidence_interval(CONFIDENCE)
+    return float(np.mean(a) - np.mean(b)), float(interval.low), float(interval.high)
+
+
+def label(low, high, claim, sign, margin):
+    """The one rule (see above); `sign` is the claimed direction of a - b, `margin` the no-effect margin."""
+    if claim == "=":
+        if -margin <= low and high <= margin:
+            return "supported"
+        return "contradicted" if low > 0 or high < 0 else "inconclusive"
+    if sign * low > 0 and sign * high > 0:
+        return "supported"
+    return "contradicted" if low > 0 or high < 0 else "inconclusive"
+
+
+def seeds_to_decide(a, b, paired, claim, sign, margin, most=100):
+    """The number of seeds per cell at which an inconclusive verdict would be decided if the observed
+    difference and spread held: the smallest n whose interval, from samples of n with the observed means
+    and standard deviations (ddof 1), gets a label other than inconclusive; None beyond `most`."""
+    a, b = np.asarray(a), np.asarray(b)
+    for n in range(max(len(a), len(b)) + 1, most + 1):
+        pattern = np.linspace(-1, 1, n)
+        pattern = pattern / pattern.std(ddof=1)  # mean 0, sample std 1
+        if paired:
+            d = a - b
+            scaled_a, scaled_b = d.mean() + d.std(ddof=1) * pattern, np.zeros(n)
+        else:
+            scaled_a, scaled_b = a.mean() + a.std(ddof=1) * pattern, b.mean() + b.std(ddof=1) * pattern[::-1]
+        _, low, high = difference_interval(scaled_a, scaled_b, paired)
+        if label(low, high, claim, sign, margin) != "inconclusive":
+            return n
+    return None
+
+
+def verdict_rows(groups):
+    """One row per (finding, env) whose two cells have runs: the per-seed values, a - b with its interval,
+    the test, the label and, where inconclusive, the seeds that would decide it."""
+    rows = []
+    for finding, comparisons in FINDINGS:
+        for env, metric, episodes, cell_a, cell_b, claim in comparisons:
+            runs_a, runs_b = groups.get((env, *cell_a), []), groups.get((env, *cell_b), [])
+            values_a, values_b = (seed_values(runs, env, metric, episodes) for runs in (runs_a, runs_b))
+            paired = cell_a[0] == cell_b[0]
+            seeds_a = seeds_b = sorted(set(values_a) & set(values_b)) if paired else None
+            if not paired:
+                seeds_a, seeds_b = sorted(values_a), sorted(values_b)
+            a, b = [values_a[s] for s in seeds_a], [values_b[s] for s in seeds_b]
+            if min(len(a), len(b)) < 2 or not np.all(np.isfinite(a + b)):
+                continue
+            sign = -1 if metric in LOWER_IS_BETTER else 1  # "better" is lower for a distance
+            margin = MARGINS.get(metric, 0.0)
+            difference, low, high = difference_interval(a, b, paired)
+            verdict = label(low, high, claim, sign, margin)
+            rows.append(dict(finding=finding, env=env, metric=metric, episodes=episodes, cell_a=cell_a,
+                             cell_b=cell_b, claim=claim, a=a, b=b, seeds=(seeds_a, seeds_b), paired=paired,
+                             difference=difference, low=low, high=high, label=verdict, margin=margin,
+                             decide=seeds_to_decide(a, b, paired, claim, sign, margin)
+                             if verdict == "inconclusive" else None))
+    return rows
+
+
+def write_verdicts(groups, path):
+    def cell(algo, memory, setting):
+        return f"{algo} {memory}" + (f" ({setting})" if setting else "")
+
+    def values(xs):
+        return " ".join(f"{x:.3f}" for x in xs)
+
+    lines = ["| finding | env | metric (episodes) | a − b | claim | per-seed a | per-seed b | a − b [95% CI] | test "
+             "| verdict | seeds to decide |", "|" + " --- |" * 11]
+    for row in verdict_rows(groups):
+        episodes = f"ep {row['episodes'][0]}" if len(row["episodes"]) == 1 else (
+            f"ep {row['episodes'][0]}-{row['episodes'][-1]}" if row["episodes"] else "final latents")
+        better = "lower" if row["metric"] in LOWER_IS_BETTER else "higher"
+        claim = (f"a better ({better})" if row["claim"] == ">" else f"no effect (±{row['margin']:g})")
+        test = (f"paired, seeds {','.join(map(str, row['seeds'][0]))}" if row["paired"] else
+                f"Welch, seeds {','.join(map(str, row['seeds'][0]))} / {','.join(map(str, row['seeds'][1]))}")
+        decide = "–" if row["label"] != "inconclusive" else (str(row["decide"]) if row["decide"] else "> 100")
+        lines.append(" | ".join([f"| {row['finding'].split('.')[0]}", row["env"],
+                                 f"{METRIC_NAMES[row['metric']]} ({episodes})",
+                                 f"{cell(*row['cell_a'])} − {cell(*row['cell_b'])}", claim, values(row["a"]),
+                                 values(row["b"]), f"{row['difference']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]",
+                                 test, f"**{row['label']}**", decide]) + " |")
+    findings = [f"{finding}" for finding, _ in FINDINGS]
+    text = "\n".join(["# Verdicts", "", *[f"- {finding}" for finding in findings], "", *lines, ""])
+    path.write_text(text, encoding="utf-8")
+    log(f"wrote {path}")
+
+
 # ----------------------------------------------------------------------------- plan
 MAX_SEEDS = 10_000  # a typo such as 0-1000000000 is refused instead of building a list of a billion seeds
 
@@ -743,6 +897,7 @@ def main(argv=None):
     plot_behaviour(groups, args.out)
     plot_goal_paths(groups, args.out)
     write_summary(groups, args.out / "summary.md")
+    write_verdicts(groups, args.out / "verdicts.md")
     return 0
 
 

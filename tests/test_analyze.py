@@ -100,7 +100,7 @@ def output(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("name", FIGURES + ["summary.md"])
+@pytest.mark.parametrize("name", FIGURES + ["summary.md", "verdicts.md"])
 def test_every_output_is_written(output, name):
     size = (output / name).stat().st_size
     assert 0 < size < 300_000
@@ -481,3 +481,50 @@ def test_oracle_runs_are_the_ceiling_and_stay_out_of_the_tsne(tmp_path, capsys, 
     assert analyze.style(key, {key: []})["color"] == "black"
     tsne_panels = len(embedded) - 4  # latent_order also fills the per-run table: 4 runs
     assert tsne_panels == 1, embedded  # the t-SNE shows the inferring group only
+
+
+@pytest.mark.parametrize("low, high, claim, sign, expected", [
+    (0.1, 0.3, ">", 1, "supported"), (-0.3, -0.1, ">", 1, "contradicted"), (-0.1, 0.3, ">", 1, "inconclusive"),
+    (-0.3, -0.1, ">", -1, "supported"), (0.1, 0.3, ">", -1, "contradicted"),  # lower is better
+    (-0.05, 0.08, "=", 1, "supported"), (0.02, 0.09, "=", 1, "supported"),  # inside the margin wins
+    (0.05, 0.3, "=", 1, "contradicted"), (-0.3, 0.05, "=", 1, "inconclusive")])
+def test_one_labelling_rule(low, high, claim, sign, expected):
+    assert analyze.label(low, high, claim, sign, margin=0.1) == expected
+
+
+@pytest.mark.filterwarnings("ignore:Precision loss")  # the planted latents order the tasks identically in every run
+def test_verdicts_pair_memories_of_one_algorithm_and_use_scipys_intervals(tmp_path):
+    """Planted success per seed: PEARL short beats long on every seed by 0.1 (paired), VariBAD long is far
+    above PEARL long (Welch); the intervals are scipy's, the labels follow the rule."""
+    from scipy import stats
+
+    runs = tmp_path / "runs"
+    for seed, long_ in enumerate([0.2, 0.4, 0.3]):
+        make_run(runs, "point", "pearl", "long", seed, long_, [1] * 5)
+        make_run(runs, "point", "pearl", "short", seed, long_ + 0.08 + 0.02 * seed, [1] * 5)  # +0.08, +0.10, +0.12
+        make_run(runs, "point", "varibad", "long", seed, 0.9 - 0.02 * seed, [1] * 5)
+    groups = analyze.group_runs(analyze.load_runs(runs)[0])
+    rows = {(row["finding"][0], row["env"]): row for row in analyze.verdict_rows(groups)}
+    memory = rows[("2", "point")]
+    assert memory["paired"] and memory["seeds"][0] == [0, 1, 2]
+    expected = stats.ttest_rel(memory["a"], memory["b"]).confidence_interval(0.95)
+    assert (memory["low"], memory["high"]) == pytest.approx((expected.low, expected.high))
+    assert memory["difference"] == pytest.approx(0.1) and memory["label"] == "supported"
+    algorithms = rows[("1", "point")]
+    expected = stats.ttest_ind(algorithms["a"], algorithms["b"], equal_var=False).confidence_interval(0.95)
+    assert not algorithms["paired"] and (algorithms["low"], algorithms["high"]) == pytest.approx((expected.low, expected.high))
+    assert algorithms["label"] == "supported"
+    analyze.write_verdicts(groups, tmp_path / "verdicts.md")
+    text = (tmp_path / "verdicts.md").read_text(encoding="utf-8")
+    assert "| 2 | point | success (ep 1-5) | pearl short − pearl long | a better (higher) |" in text
+    assert ("2", "cheetah") not in rows  # no runs, no row
+
+
+def test_seeds_to_decide_grows_with_the_noise():
+    a, b = [0.30, 0.50, 0.40], [0.25, 0.35, 0.45]
+    few = analyze.seeds_to_decide(a, b, paired=False, claim=">", sign=1, margin=0.1)
+    noisier = analyze.seeds_to_decide([0.1, 0.7, 0.4], [0.05, 0.55, 0.4], paired=False, claim=">", sign=1,
+                                      margin=0.1, most=1000)
+    assert few is not None and noisier is not None and 3 < few < noisier
+    assert analyze.seeds_to_decide([0.3, 0.31, 0.29], [0.3, 0.3, 0.3], paired=True, claim=">", sign=1,
+                                   margin=0.1, most=30) is None  # no effect: an effect claim stays undecided
