@@ -505,8 +505,8 @@ def add_run_flags(p, memory):
     p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="run seed (tune on >= 100; study seeds 0-4)")
     p.add_argument("--iterations", type=int_in(1, 10**7), help="training iterations (per-env default)")
     p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu", help="torch device")
-    p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (a 2nd thread gains ~30%% "
-                   "alone, and is up to 27x slower beside another busy process)")
+    p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (two are several times "
+                   "slower beside another busy process: tests/benchmark.py busy)")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--checkpoint-every", type=int_in(1, 10**7),
                    help="iterations between checkpoints, also written at the end (per-env default: ~10 CPU-minutes)")
