@@ -207,3 +207,10 @@ def test_checkpoint_holds_every_generator_and_loads_safely(tmp_path):
     assert set(checkpoint["optimizers"]) == {"critic_and_encoder", "actor", "alpha"}
     assert checkpoint["loop"]["iteration"] == checkpoint["loop"]["checkpoint"] == 2 and len(checkpoint["loop"]["rows"]) == 2
     assert not [p for p in os.listdir(run_dir) if p.endswith(".tmp")]
+
+
+@ALGOS
+def test_how_often_a_run_checkpoints_never_changes_it(algo, tmp_path):
+    often = algo.main(argv(algo, tmp_path / "often", 4, "--checkpoint-every", "1"))
+    rarely = algo.main(argv(algo, tmp_path / "rarely", 4, "--checkpoint-every", "1000"))
+    assert_same_run(often, rarely)
