@@ -863,4 +863,5 @@ def eval_only_path(p, args, source, argv):
 
 
 if __name__ == "__main__":
-    main()
+    with one_line_stops(lambda: "stopped before the run began; nothing to resume"):  # main() has its own after that
+        main()
