@@ -745,10 +745,11 @@ def resolved_config(parser, algo, env, memory, extra):
     return {key: value for key, value in vars(args).items() if key not in BOOKKEEPING}
 
 
-def run_matches(run, expected):
-    """A finished run counts for a plan cell when every setting it recorded equals what the cell's command
-    resolves to today; a setting that an older run's config lacks (a newer flag) is taken to match."""
-    return all(key not in run["config"] or run["config"][key] == value for key, value in expected.items())
+def run_matches(run, expected, defaults):
+    """A run counts for a plan cell when every setting it recorded equals what the cell's command resolves to
+    today. A setting that an older run's config lacks (a flag added since) counts as that flag's default,
+    the behaviour the run had: it matches a cell that keeps the default, not one that sets the new flag."""
+    return all(run["config"].get(key, defaults.get(key)) == value for key, value in expected.items())
 
 
 # Flags that plan sets itself: after "--" they would send a cell's run elsewhere or train another cell.
@@ -804,17 +805,18 @@ def plan(argv):
             parser.error(f"{flag} {folder} is not a directory")
     expected = {(env, algo, memory): resolved_config(parser, algo, env, memory, extra)
                 for env in args.env for algo in args.algo for memory in args.memory}
+    defaults = {cell: resolved_config(parser, cell[1], cell[0], cell[2], []) for cell in expected}
     done, resumable = set(), {}
     for folder in {args.results, args.out}:
         if folder.is_dir():
             for run in load_runs(folder)[0]:
                 cell = (run["env"], run["algo"], run["memory"])
-                if cell in expected and run_matches(run, expected[cell]):
+                if cell in expected and run_matches(run, expected[cell], defaults[cell]):
                     done.add((*cell, run["seed"]))
     if args.out.is_dir():
         for run in unfinished_runs(args.out):
             cell = (run["env"], run["algo"], run["memory"])
-            if cell in expected and run_matches(run, expected[cell]):
+            if cell in expected and run_matches(run, expected[cell], defaults[cell]):
                 resumable.setdefault((*cell, run["seed"]), run["folder"])
     for seed in args.seeds:  # seed-major: a study cut short still has every cell's first seeds
         for env in args.env:

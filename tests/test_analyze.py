@@ -528,3 +528,13 @@ def test_seeds_to_decide_grows_with_the_noise():
     assert few is not None and noisier is not None and 3 < few < noisier
     assert analyze.seeds_to_decide([0.3, 0.31, 0.29], [0.3, 0.3, 0.3], paired=True, claim=">", sign=1,
                                    margin=0.1, most=30) is None  # no effect: an effect claim stays undecided
+
+
+def test_plan_takes_a_flag_an_older_run_lacks_as_its_default(tmp_path, capsys):
+    """A run from before --oracle existed ran without it: it counts for the default cell, not the oracle's."""
+    results = tmp_path / "results"
+    make_run(results, "point", "pearl", "short", 0, 0.5, [1] * 5)  # its config has no "oracle" key
+    argv = ["plan", "--env", "point", "--algo", "pearl", "--memory", "short", "--seeds", "0", "--results", str(results)]
+    assert analyze.main(argv) == 0 and capsys.readouterr().out == ""
+    assert analyze.main(argv + ["--", "--oracle"]) == 0
+    assert capsys.readouterr().out.strip().endswith("--seed 0 --threads 1 --out " + str(results) + " --oracle")
