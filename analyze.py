@@ -12,7 +12,7 @@ the default as if it were another seed; each group is named by those values. Wri
   tsne_<env>_<algo>.png             t-SNE of the final latents, one panel per group, with its latent order
   behaviour_<env>_<algo>_<group>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
   paths_<env>.png                   point, ant: every group's paths for one test goal (the paper's Fig. 9-10)
-  summary.md                        the final test per episode as mean ± std over seeds, and every run
+  summary.md                        the final test per episode as mean ± sample std over seeds, and every run
 Success is "the goal region was reached" (point, ant) or "the velocity band was held over the episode's
 second half" (cheetah, whose mean |v - v*| there is the separate `speed_error`); the ant also gets
 `final_distance`, the distance to the goal at an episode's last step (standing still: 1). Half-written run
@@ -47,6 +47,8 @@ from scipy import stats  # installed with scikit-learn: the t tests and their co
 from sklearn.manifold import TSNE
 from threadpoolctl import threadpool_limits  # a scikit-learn dependency
 
+from buffers import MEMORY_MODES  # numpy only: the memory modes, in the order of their line styles
+
 try:
     from envs import ENV_NAMES, GOAL_RADIUS  # the env names; the success disc around the goal (point, ant)
 except ImportError:  # envs needs gymnasium and mujoco; the figures do not
@@ -63,9 +65,14 @@ EXTRA_METRICS = {"cheetah": ("speed_error", "speed error", "speed error |v - v*|
 # sample sizes are among them because evaluating never changes the training run (tested).
 BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "resume", "checkpoint_every", "versions",
                "command_line", "eval_every", "eval_runs", "final_runs"}
-MEMORY_COLOURS = {"long": "tab:blue", "short": "tab:orange", "short-all": "tab:green"}
-ALGO_LINES = {"pearl": "-", "varibad": "--"}
-SETTING_MARKERS = "osD^vP*X"  # one per setting of the same algo and memory
+# The main figures show the paper's cells (both algorithms x long / short at the defaults, and the oracle
+# ceiling): one colour per algorithm, one line style and marker per memory. Every other group is an arm,
+# drawn in its own figure against the defaults of its algorithm.
+PAPER_MEMORIES = ("long", "short")
+ALGO_COLOURS = {"pearl": "tab:blue", "varibad": "tab:red"}
+ARM_COLOUR = "tab:green"
+LINE_STYLES = ("-", "--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1)), (0, (1, 3)), (0, (8, 2, 2, 2)))
+MARKERS = "osD^vP*"  # 7 markers against 8 line styles: 56 memories before a (style, marker) pair repeats
 DPI = 100
 
 
@@ -105,13 +112,37 @@ def is_oracle(key):
     return "oracle=True" in key[3].split()
 
 
-def style(key, groups):
-    env, algo, memory, setting = key
+def style(key, memories, colour=None):
+    """Colour by algorithm (or `colour`), line style and marker by memory: the modes of buffers.py in their
+    order, then any other memory the runs name, so a new mode gets its own style without an edit here."""
     if is_oracle(key):  # one look for the ceiling, whatever its memory
-        return dict(color="black", linestyle=":", marker="*")
-    settings = sorted({k[3] for k in groups if k[:3] == (env, algo, memory)})
-    return dict(color=MEMORY_COLOURS.get(memory, "tab:gray"), linestyle=ALGO_LINES.get(algo, ":"),
-                marker=SETTING_MARKERS[settings.index(setting) % len(SETTING_MARKERS)])
+        return dict(color="black", linestyle=(0, (1, 1)), marker="*")
+    order = list(MEMORY_MODES) + sorted(set(memories) - set(MEMORY_MODES))
+    i = order.index(key[2])
+    return dict(color=colour or ALGO_COLOURS.get(key[1], "tab:gray"), linestyle=LINE_STYLES[i % len(LINE_STYLES)],
+                marker=MARKERS[i % len(MARKERS)])
+
+
+def paper_cells(groups):
+    """The groups of the main figures: long and short memory at the defaults, and the oracle ceiling."""
+    return {key: runs for key, runs in groups.items()
+            if (key[2] in PAPER_MEMORIES and not key[3]) or key[3] == "oracle=True"}
+
+
+def arms(groups):
+    """(env, algo, arm name, the arm's groups, the default groups it is drawn against) for every group that
+    is not a paper cell: a setting (against the defaults of the same memories) or another memory at the
+    defaults (against long and short)."""
+    found = []
+    for env, algo, setting in sorted({(k[0], k[1], k[3]) for k in groups if not is_oracle(k)}):
+        members = [k for k in groups if k[:2] == (env, algo) and k[3] == setting]
+        if setting:
+            base = [(env, algo, k[2], "") for k in members if (env, algo, k[2], "") in groups]
+            found.append((env, algo, setting, members, base))
+        else:
+            base = [k for k in members if k[2] in PAPER_MEMORIES]
+            found += [(env, algo, f"memory={k[2]}", [k], base) for k in members if k[2] not in PAPER_MEMORIES]
+    return found
 
 
 def save(fig, path):
@@ -211,23 +242,35 @@ def load_run(folder):
                 curve=read_eval_rows(rows), adaptation=adaptation, **cost)
 
 
+def flag_defaults(algo):
+    """{config key: its flag's default} from the script's own parser: what a run had before the flag existed."""
+    parser, _ = importlib.import_module(algo).parse_args([])
+    return {action.dest: action.default for action in parser._actions}
+
+
 def group_runs(runs):
     """{(env, algo, memory, setting): runs sorted by seed}. Runs of one env and algo that differ in a config
     value (bookkeeping and the seed aside) are in different groups; `setting` names the values in which a
-    group departs from the most common one among those runs, e.g. "stale_beliefs=True" ("" for none)."""
+    group departs from the most common one among those runs (on a tie, the flag's default), e.g.
+    "stale_beliefs=True" ("" for none).
+    A key that an older run's config lacks holds its flag's default there: the run behaved so."""
     families = defaultdict(list)
     for run in runs:
         families[(run["env"], run["algo"])].append(run)
     groups = defaultdict(list)
     for (env, algo), members in families.items():
         keys = sorted({key for run in members for key in run["config"]} - BOOKKEEPING - {"env", "algo", "memory"})
-        values = {key: Counter(json.dumps(run["config"][key]) for run in members if key in run["config"]).most_common()
-                  for key in keys}
-        common = {key: counts[0][0] for key, counts in values.items()  # one value held by a strict majority
-                  if len(counts) == 1 or counts[0][1] > counts[1][1]}
+        defaults = flag_defaults(algo)
 
-        def value(run, key):  # a run from before a flag existed is taken to have its common value
-            return json.dumps(run["config"][key]) if key in run["config"] else common.get(key, "null")
+        def value(run, key):
+            return json.dumps(run["config"][key] if key in run["config"] else defaults.get(key))
+        values = {key: Counter(value(run, key) for run in members).most_common() for key in keys}
+        common = {}  # the value held by the most runs; on a tie, the flag's default if it is among the tied
+        for key, counts in values.items():
+            tied = [value for value, count in counts if count == counts[0][1]]
+            default = json.dumps(defaults.get(key))
+            if len(tied) == 1 or default in tied:
+                common[key] = tied[0] if len(tied) == 1 else default
         for run in members:
             setting = " ".join(f"{key}={json.loads(value(run, key))}" for key in keys
                                if len(values[key]) > 1 and value(run, key) != common.get(key))
@@ -248,6 +291,14 @@ def load_runs(runs_dir, wanted_seeds=None):
     return runs, skipped
 
 
+def sample_std(values, axis=0):
+    """The spread over seeds everywhere in this file: the sample standard deviation (ddof 1), 0 for one seed."""
+    values = np.asarray(values, dtype=float)
+    count = np.sum(np.isfinite(values), axis=axis)
+    centred = values - np.nanmean(values, axis=axis, keepdims=True)
+    return np.sqrt(np.nansum(centred**2, axis=axis) / np.maximum(count - 1, 1))
+
+
 def episode_means(runs, key):
     """[seeds, episodes]: each seed's final-test metric per episode, mean over tasks and runs."""
     means = [run["adaptation"][key].mean(axis=(0, 1)) for run in runs]
@@ -263,93 +314,114 @@ def mean_over_seeds(curves):
         order = np.argsort(x)
         inside = (grid >= x.min()) & (grid <= x.max())
         values[i, inside] = np.interp(grid[inside], x[order], y[order])
-    return grid, np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+    return grid, np.nanmean(values, axis=0), sample_std(values)
 
 
 # ----------------------------------------------------------------------------- figures
-def plot_training_curves(groups, path):
-    """Eval return and success against env steps, and a third row with the env's extra metric where the
-    runs logged it (the cheetah's speed error, the ant's final distance: how close the walks end)."""
-    envs = sorted({key[0] for key in groups})
-    logged = {env: [EXTRA_METRICS[env]] if env in EXTRA_METRICS and any(
-        EXTRA_METRICS[env][0] in run["curve"] for key, runs in groups.items() if key[0] == env for run in runs)
-        else [] for env in envs}
-    rows = 2 + any(logged.values())
-    fig, axes = plt.subplots(rows, len(envs), figsize=(4.5 * len(envs), 3.25 * rows), squeeze=False, sharex="col",
-                             layout="constrained")
-    for col, env in enumerate(envs):
-        top, bottom = axes[:2, col]
-        panels = [(top, "returns"), (bottom, "success")] + [(axes[2, col], key) for key, _, _ in logged[env]]
-        for key, runs in groups.items():
-            curves = [run["curve"] for run in runs if len(run["curve"]["steps"])]
-            if key[0] != env or not curves:
-                continue
-            for ax, metric in panels:
-                curves_with = [c for c in curves if metric in c]
-                if not curves_with:  # runs from before the metric was logged
-                    continue
-                grid, mean, std = mean_over_seeds([(c["steps"], c[metric].mean(axis=1)) for c in curves_with])
-                kwargs = dict(style(key, groups), markersize=4, markevery=max(1, len(grid) // 6))
-                ax.plot(grid, mean, label=f"{group_label(key, 75)} ({seeds(len(curves_with))})", **kwargs)
-                ax.fill_between(grid, mean - std, mean + std, color=kwargs["color"], alpha=0.2, linewidth=0)
-        top.set_title(env)
-        top.set_ylabel("eval return (mean over episodes)")
-        bottom.set_ylabel(f"eval {metric_label(env)}", fontsize=8 if env == "cheetah" else None)
-        bottom.set_ylim(-0.05, 1.05)
-        for _, _, label in logged[env]:
-            axes[2, col].set_ylabel(f"eval {label}", fontsize=8)
-        last = axes[len(panels) - 1, col]
-        last.set_xlabel("env steps")
-        last.xaxis.set_tick_params(labelbottom=True)  # sharex hides it where the column's last row is blank
-        for ax in axes[len(panels):, col]:
-            ax.axis("off")
-        if not top.lines:
-            top.text(0.5, 0.5, "no evaluation rows yet", transform=top.transAxes, ha="center")
-        for ax, _ in panels:
-            ax.grid(alpha=0.3)
-            ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
-    figure_legend(fig, axes[0])
-    fig.suptitle("Training: periodic evaluation on the test tasks (mean ± std over seeds)")
-    save(fig, path)
+def env_metrics(env):
+    """(metric, axis label) of an env's panels: return, success, and its extra metric where it has one."""
+    return [("returns", "return"), ("success", metric_label(env))] + (
+        [EXTRA_METRICS[env][::2]] if env in EXTRA_METRICS else [])
 
 
-def plot_adaptation(groups, path):
-    """Return and success per test episode (the paper's Fig. 8), and a third row with the env's extra metric
-    (the cheetah's speed error, the ant's final distance; blank for the point robot)."""
+def draw_curves(ax, members, metric, styles, seed_counts=True):
+    """Periodic evaluation of `metric` (mean over the 5 episodes) against env steps, mean ± std over seeds."""
+    for key, runs in members:
+        curves = [run["curve"] for run in runs if len(run["curve"]["steps"]) and metric in run["curve"]]
+        if not curves:  # no evaluation rows yet, or runs from before the metric was logged
+            continue
+        grid, mean, std = mean_over_seeds([(c["steps"], c[metric].mean(axis=1)) for c in curves])
+        kwargs = dict(styles[key], markersize=4, markevery=max(1, len(grid) // 6))
+        ax.plot(grid, mean, label=group_label(key, 75) + (f" ({seeds(len(curves))})" if seed_counts else ""), **kwargs)
+        ax.fill_between(grid, mean - std, mean + std, color=kwargs["color"], alpha=0.15, linewidth=0)
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
+    ax.set_xlabel("env steps")
+    ax.grid(alpha=0.3)
+
+
+def draw_adaptation(ax, members, metric, styles, seed_counts=True):
+    """The final test's `metric` per episode, mean over seeds with the std as error bars; VariBAD's trained
+    horizon (the episodes of its training rollouts) is shaded, because later beliefs are past it."""
+    num_episodes = max(episode_means(runs, "returns").shape[1] for _, runs in members)
+    horizons = sorted({run["config"]["episodes_per_task"] for key, runs in members if key[1] == "varibad"
+                       for run in runs if run["config"].get("episodes_per_task", num_episodes) < num_episodes})
+    for horizon in horizons:
+        ax.axvspan(0.5, horizon + 0.5, color="0.9", zorder=0, label=f"VariBAD's trained horizon ({horizon} episodes)")
+    for i, (key, runs) in enumerate(members):
+        per_seed = episode_means(runs, metric)
+        episodes = np.arange(1, per_seed.shape[1] + 1) + 0.08 * (i - (len(members) - 1) / 2)  # dodge
+        ax.errorbar(episodes, per_seed.mean(axis=0), yerr=sample_std(per_seed), capsize=3,
+                    label=group_label(key, 75) + (f" ({seeds(len(runs))})" if seed_counts else ""), **styles[key])
+    ax.set_xticks(range(1, num_episodes + 1))
+    ax.set_xlabel("episode of the test run")
+    ax.grid(alpha=0.3)
+
+
+def label_axis(ax, metric, label, prefix=""):
+    ax.set_ylabel(prefix + label, fontsize=8 if len(label) > 25 else None)
+    if metric == "success":
+        ax.set_ylim(-0.05, 1.05)
+
+
+def plot_by_env(groups, path, styles, draw, title, prefix=""):
+    """One column per env, one row per metric (return, success, the env's extra metric); the legend names the
+    cells and each column's title their numbers of seeds."""
     envs = sorted({key[0] for key in groups})
-    rows = 2 + any(env in EXTRA_METRICS for env in envs)
+    rows = max(len(env_metrics(env)) for env in envs)
     fig, axes = plt.subplots(rows, len(envs), figsize=(4.5 * len(envs), 3.2 * rows), squeeze=False,
                              layout="constrained")
     for col, env in enumerate(envs):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
-        metrics = [("returns", "return"), ("success", metric_label(env))]
-        metrics += [EXTRA_METRICS[env][::2]] if env in EXTRA_METRICS else []
-        # VariBAD trains on rollouts of `episodes_per_task` episodes; test episodes past them are beyond
-        # anything its belief was trained on, so the trained horizon is shaded.
-        num_episodes = max(episode_means(runs, "returns").shape[1] for _, runs in members)
-        horizons = sorted({run["config"]["episodes_per_task"] for key, runs in members if key[1] == "varibad"
-                           for run in runs if run["config"].get("episodes_per_task", num_episodes) < num_episodes})
+        metrics = env_metrics(env)
         for ax, (metric, label) in zip(axes[:, col], metrics):
-            for horizon in horizons:
-                ax.axvspan(0.5, horizon + 0.5, color="0.9", zorder=0,
-                           label=f"VariBAD's trained horizon ({horizon} episodes)")
-            for i, (key, runs) in enumerate(members):
-                per_seed = episode_means(runs, metric)
-                episodes = np.arange(1, per_seed.shape[1] + 1) + 0.08 * (i - (len(members) - 1) / 2)  # dodge
-                ax.errorbar(episodes, per_seed.mean(axis=0), yerr=per_seed.std(axis=0), capsize=3,
-                            label=f"{group_label(key, 75)} ({seeds(len(runs))})", **style(key, groups))
-            ax.set_ylabel(label, fontsize=8 if env == "cheetah" else None)
-            if metric == "success":
-                ax.set_ylim(-0.05, 1.05)
-            ax.set_xticks(range(1, num_episodes + 1))
-            ax.set_xlabel("episode of the test run")
-            ax.grid(alpha=0.3)
+            draw(ax, members, metric, styles, seed_counts=False)
+            label_axis(ax, metric, label, prefix)
         for ax in axes[len(metrics):, col]:
             ax.axis("off")
-        axes[0, col].set_title(env)
+        counts = sorted({len(runs) for _, runs in members})
+        axes[0, col].set_title(f"{env} ({seeds(counts[0]) if len(counts) == 1 else f'{counts[0]}-{counts[-1]} seeds'}"
+                               " per cell)")
+        if not axes[0, col].lines:
+            axes[0, col].text(0.5, 0.5, "no evaluation rows yet", transform=axes[0, col].transAxes, ha="center")
     figure_legend(fig, axes[0])
-    fig.suptitle("Final adaptation test: mean over tasks and runs, error bars = std over seeds")
+    fig.suptitle(title)
     save(fig, path)
+
+
+def group_styles(groups):
+    return {key: style(key, [k[2] for k in groups]) for key in groups}
+
+
+def plot_training_curves(groups, path):
+    """The paper's Fig. 4-5: periodic evaluation (return, success, the extra metric) against env steps."""
+    plot_by_env(groups, path, group_styles(groups), draw_curves, "Training: periodic evaluation on the test tasks "
+                "(mean over episodes; mean ± sample std over seeds)", prefix="eval ")
+
+
+def plot_adaptation(groups, path):
+    """The paper's Fig. 8: the final test's return, success (and the extra metric) per test episode."""
+    plot_by_env(groups, path, group_styles(groups), draw_adaptation,
+                "Final adaptation test: mean over tasks and runs, error bars = sample std over seeds")
+
+
+def plot_arm(groups, env, algo, name, members, base, out):
+    """An arm against the defaults it departs from: the final test per episode (top) and the training
+    curves (bottom), one column per metric; the arm in its own colour, memories by line style."""
+    memories = [key[2] for key in groups]
+    styles = {**{key: style(key, memories) for key in base},
+              **{key: style(key, memories, ARM_COLOUR) for key in members}}
+    chosen = [(key, groups[key]) for key in base + members]
+    metrics = env_metrics(env)
+    fig, axes = plt.subplots(2, len(metrics), figsize=(4.3 * len(metrics), 6.2), squeeze=False, layout="constrained")
+    for col, (metric, label) in enumerate(metrics):
+        draw_adaptation(axes[0, col], chosen, metric, styles)
+        draw_curves(axes[1, col], chosen, metric, styles)
+        label_axis(axes[0, col], metric, label)
+        label_axis(axes[1, col], metric, label, prefix="eval ")
+    figure_legend(fig, axes[0])
+    fig.suptitle(f"{env} / {algo}: the arm {name} (green) against the defaults\n"
+                 "top: final adaptation test per episode; bottom: periodic evaluation during training", fontsize=10)
+    save(fig, out / f"arm_{env}_{algo}{setting_slug(name)}.png")
 
 
 def task_parameter(tasks, env):
@@ -509,7 +581,7 @@ def plot_goal_paths(groups, out):
 def write_summary(groups, path):
     lines = ["# Final adaptation test", "",
              "Per episode of the final test (adaptation.npz): mean over tasks and runs for each seed, "
-             "then mean ± std (ddof=0) over seeds. Success: the goal region was reached (point, ant); the "
+             "then mean ± sample std (ddof 1; 0 for one seed) over seeds. Success: the goal region was reached (point, ant); the "
              "velocity band |v - v*| <= 0.5 was held over the episode's second half (cheetah, whose mean "
              "|v - v*| there is the speed error, lower is better). A group's setting names the config "
              "values in which it departs from the most common value among the runs of its env and algo "
@@ -526,7 +598,7 @@ def write_summary(groups, path):
             cells = [env, algo, memory, setting or "default", ", ".join(str(run["seed"]) for run in runs)]
             for metric in metrics:
                 per_seed = episode_means(runs, metric)
-                cells += [f"{per_seed[:, k].mean():.2f} ± {per_seed[:, k].std():.2f}" if k < per_seed.shape[1]
+                cells += [f"{per_seed[:, k].mean():.2f} ± {sample_std(per_seed[:, k]):.2f}" if k < per_seed.shape[1]
                           else "–" for k in range(episodes)]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
@@ -580,6 +652,10 @@ LOWER_IS_BETTER = {"final_distance", "speed_error"}
 METRIC_NAMES = {"success": "success", "returns": "return", "final_distance": "final distance",
                 "latent_order": "latent order"}
 ALL_EPISODES, AFTER_THE_FIRST = (1, 2, 3, 4, 5), (2, 3, 4, 5)
+# The measured arms that depart from a default (README): oyster's posterior-heavy context for PEARL, BOReL's
+# 5 rollouts per task and iteration and its stale beliefs for VariBAD.
+POSTERIOR_ARM, FIVE_ROLLOUTS = "posterior_episodes=15 rl_episodes=0", "initial_rollouts=5 rollouts_per_task=5"
+STALE = "stale_beliefs=True"
 # (finding, env, metric, episodes, cell a, cell b, claim): a cell is (algo, memory, setting as named by
 # group_runs, "" for the defaults); claim ">" = a is better than b, "=" = no effect.
 FINDINGS = [
@@ -589,12 +665,15 @@ FINDINGS = [
         ("ant", "final_distance", (2,), ("varibad", "long", ""), ("pearl", "long", ""), "=")]),
     ("2. PEARL is sensitive to memory: short memory beats long (Fig. 5, 8-9)", [
         ("point", "success", ALL_EPISODES, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
+        ("point", "success", ALL_EPISODES, ("pearl", "short-all", ""), ("pearl", "long", ""), ">"),
+        ("point", "success", ALL_EPISODES, ("pearl", "short", POSTERIOR_ARM), ("pearl", "long", POSTERIOR_ARM), ">"),
         ("cheetah", "returns", ALL_EPISODES, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
         ("ant", "final_distance", (2,), ("pearl", "short", ""), ("pearl", "long", ""), ">")]),
     ("3. VariBAD is robust to memory (Fig. 5, 8, 10)", [
         ("point", "success", ALL_EPISODES, ("varibad", "short", ""), ("varibad", "long", ""), "="),
-        ("point", "success", ALL_EPISODES, ("varibad", "short", "initial_rollouts=5 rollouts_per_task=5"),
-         ("varibad", "long", "initial_rollouts=5 rollouts_per_task=5"), "="),
+        ("point", "success", ALL_EPISODES, ("varibad", "short-all", ""), ("varibad", "long", ""), "="),
+        ("point", "success", ALL_EPISODES, ("varibad", "short", FIVE_ROLLOUTS), ("varibad", "long", FIVE_ROLLOUTS), "="),
+        ("point", "success", ALL_EPISODES, ("varibad", "short", STALE), ("varibad", "long", STALE), "="),
         ("cheetah", "returns", ALL_EPISODES, ("varibad", "short", ""), ("varibad", "long", ""), "="),
         ("ant", "final_distance", (2,), ("varibad", "short", ""), ("varibad", "long", ""), "=")]),
     ("4. VariBAD adapts from the first episode, PEARL's first episode explores (Fig. 8)", [
@@ -603,13 +682,15 @@ FINDINGS = [
         ("ant", "final_distance", (1,), ("varibad", "long", ""), ("pearl", "long", ""), ">")]),
     ("5. Long memory keeps PEARL from adapting in navigation: short reaches the goal after episode 1 (Fig. 9)", [
         ("point", "success", AFTER_THE_FIRST, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
+        ("point", "success", AFTER_THE_FIRST, ("pearl", "short", POSTERIOR_ARM), ("pearl", "long", POSTERIOR_ARM), ">"),
         ("ant", "success", AFTER_THE_FIRST, ("pearl", "short", ""), ("pearl", "long", ""), ">")]),
     ("6. t-SNE: VariBAD's latents order the tasks better than PEARL's (Fig. 6-7)", [
         ("point", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
         ("cheetah", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
         ("ant", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">")]),
     ("7. VariBAD with short memory explores better on the point robot (Fig. 8)", [
-        ("point", "success", (1,), ("varibad", "short", ""), ("varibad", "long", ""), ">")]),
+        ("point", "success", (1,), ("varibad", "short", ""), ("varibad", "long", ""), ">"),
+        ("point", "success", (1,), ("varibad", "short", FIVE_ROLLOUTS), ("varibad", "long", FIVE_ROLLOUTS), ">")]),
 ]
 
 
@@ -685,10 +766,18 @@ def verdict_rows(groups):
     return rows
 
 
-def write_verdicts(groups, path):
+def compared_cells(cell_a, cell_b):
+    """ "pearl short − long (setting)" when the cells differ in memory only, else both cells in full."""
     def cell(algo, memory, setting):
         return f"{algo} {memory}" + (f" ({setting})" if setting else "")
+    (algo_a, memory_a, setting_a), (algo_b, memory_b, setting_b) = cell_a, cell_b
+    if (algo_a, setting_a) == (algo_b, setting_b):
+        return f"{algo_a} {memory_a} − {memory_b}" + (f" ({setting_a})" if setting_a else "")
+    return f"{cell(*cell_a)} − {cell(*cell_b)}"
 
+
+def write_verdicts(groups, path):
+    """verdicts.md: the findings, the rule, and one table row per verdict_rows row (the README holds a copy)."""
     def values(xs):
         return " ".join(f"{x:.3f}" for x in xs)
 
@@ -704,11 +793,20 @@ def write_verdicts(groups, path):
         decide = "–" if row["label"] != "inconclusive" else (str(row["decide"]) if row["decide"] else "> 100")
         lines.append(" | ".join([f"| {row['finding'].split('.')[0]}", row["env"],
                                  f"{METRIC_NAMES[row['metric']]} ({episodes})",
-                                 f"{cell(*row['cell_a'])} − {cell(*row['cell_b'])}", claim, values(row["a"]),
+                                 compared_cells(row["cell_a"], row["cell_b"]), claim, values(row["a"]),
                                  values(row["b"]), f"{row['difference']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]",
                                  test, f"**{row['label']}**", decide]) + " |")
-    findings = [f"{finding}" for finding, _ in FINDINGS]
-    text = "\n".join(["# Verdicts", "", *[f"- {finding}" for finding in findings], "", *lines, ""])
+    rule = ("A cell's value per seed is the metric's mean over the test tasks, the test runs and the episodes "
+            "named (latent order: of the final latents). a − b is paired by seed within an algorithm (its long "
+            "and short runs of a seed share the initial networks and the env seeds), Welch's unpaired t test "
+            f"between algorithms, with scipy's {CONFIDENCE:.0%} t interval. A claim of an effect is "
+            "**supported** when the interval excludes 0 in the claimed direction, **contradicted** when it "
+            "excludes 0 in the other, else **inconclusive**; a claim of no effect is **supported** when the "
+            "interval lies within ±margin, **contradicted** when it excludes 0, else **inconclusive**. Seeds "
+            "to decide: the seeds per cell at which an inconclusive verdict would be decided if the observed "
+            "mean and sample std held.")
+    text = "\n".join(["<!-- written by analyze.py from the run folders; regenerate, do not edit -->",
+                      *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "", *lines, ""])
     path.write_text(text, encoding="utf-8")
     log(f"wrote {path}")
 
@@ -891,13 +989,17 @@ def main(argv=None):
         if len(set(seeds_)) < len(seeds_):
             log(f"  note: {key[0]} / {group_label(key)} has a seed more than once; each run counts")
 
-    for stale in [*args.out.glob("behaviour_*.png"), *args.out.glob("tsne_*.png"), *args.out.glob("paths_*.png")]:
-        stale.unlink()  # this run's groups decide which of these exist; the other outputs are overwritten
-    plot_training_curves(groups, args.out / "training_curves.png")
-    plot_adaptation(groups, args.out / "adaptation.png")
-    plot_tsne(groups, args.out)
+    for pattern in ("behaviour_*.png", "tsne_*.png", "paths_*.png", "arm_*.png"):
+        for stale in args.out.glob(pattern):
+            stale.unlink()  # this run's groups decide which of these exist; the other outputs are overwritten
+    cells = paper_cells(groups)
+    plot_training_curves(cells or groups, args.out / "training_curves.png")
+    plot_adaptation(cells or groups, args.out / "adaptation.png")
+    for env, algo, name, members, base in arms(groups):
+        plot_arm(groups, env, algo, name, members, base, args.out)
+    plot_tsne(cells or groups, args.out)
     plot_behaviour(groups, args.out)
-    plot_goal_paths(groups, args.out)
+    plot_goal_paths(cells or groups, args.out)
     write_summary(groups, args.out / "summary.md")
     write_verdicts(groups, args.out / "verdicts.md")
     return 0

@@ -8,6 +8,9 @@
 
 The memory strategy acts only through the two window functions below: `inference_window` (what the
 inference network samples) and `rl_window` (what the RL batch samples; everything except in short-all).
+Each returns a sampling weight per stored trajectory of a task: a 0/1 mask (every mode here) draws
+uniformly over the transitions inside the window; other weights make a transition of trajectory i
+w_i / w_j times as likely as one of trajectory j (e.g. newer rounds more likely).
 """
 
 import numpy as np
@@ -16,7 +19,8 @@ MEMORY_MODES = ("long", "short", "short-all")  # pearl.py and varibad.py take th
 
 
 def inference_window(memory, rounds, for_inference, current_round):
-    """Which stored trajectories of a task the inference network may sample (a boolean mask).
+    """The weight with which the inference network samples each stored trajectory of a task (here a 0/1
+    mask: which trajectories it may sample).
 
     Long memory: every trajectory ever stored for inference, so the encoder sees the task's whole
     history, collected by many past policies. Short memory (and short-all): only trajectories from the
@@ -29,8 +33,8 @@ def inference_window(memory, rounds, for_inference, current_round):
 
 
 def rl_window(memory, rounds, current_round):
-    """Which stored trajectories of a task the RL batch may sample (a boolean mask), or None for every
-    stored transition. Long and short: None (PEARL's code never clears the RL buffer). Short-all, the
+    """The weight with which the RL batch samples each stored trajectory of a task (here a 0/1 mask), or
+    None for every stored transition alike. Long and short: None (PEARL's code never clears the RL buffer). Short-all, the
     paper's wording (section 3.3, "clearing the replay buffer at the start of each training iteration"):
     only the task's latest collection round."""
     if memory == "short-all":
@@ -120,25 +124,41 @@ class TaskStorage:
         """Mask over trajectories: True where FIFO eviction has not touched any of its transitions."""
         return self.traj_start[:self.num_traj] >= self.num_added - self.capacity
 
+    def weighted(self, weights):
+        """(indices, weights) of the fully stored trajectories (FIFO) with a positive window weight."""
+        weights = np.asarray(weights, dtype=float)
+        if weights.shape != (self.num_traj,) or not np.all(np.isfinite(weights) & (weights >= 0)):
+            raise ValueError(f"a window needs one finite weight >= 0 per trajectory ({self.num_traj}), got "
+                             f"{weights.shape} {weights[:5]}")
+        trajs = np.flatnonzero(self.fully_stored() & (weights > 0))
+        return trajs, weights[trajs]
+
     def window(self, memory):
-        """Indices of the trajectories in the inference window that are still fully stored (FIFO)."""
+        """(indices, weights) of the trajectories in the inference window that are still fully stored."""
         n = self.num_traj
-        in_window = inference_window(memory, self.traj_round[:n], self.traj_for_inference[:n], self.round)
-        return np.flatnonzero(self.fully_stored() & in_window)
+        return self.weighted(inference_window(memory, self.traj_round[:n], self.traj_for_inference[:n], self.round))
 
     def rl_trajectories(self, memory):
-        """Indices of the fully stored trajectories in the RL window, or None when it is all stored data."""
-        in_window = rl_window(memory, self.traj_round[:self.num_traj], self.round)
-        return None if in_window is None else np.flatnonzero(self.fully_stored() & in_window)
+        """(indices, weights) of the fully stored trajectories in the RL window, or None when it is all
+        stored data alike."""
+        weights = rl_window(memory, self.traj_round[:self.num_traj], self.round)
+        return None if weights is None else self.weighted(weights)
 
-    def sample_from(self, trajs, n, rng):
-        """Absolute indices of n transitions drawn uniformly over the transitions of trajectories `trajs`,
-        in collection order."""
+    def sample_from(self, trajs, weights, n, rng):
+        """Absolute indices of n transitions of trajectories `trajs`, in collection order: uniform over their
+        transitions when the weights are equal (one integer draw each), else a transition of trajectory i
+        with probability proportional to weights[i] (one uniform draw each: which trajectory and where)."""
         lengths = self.traj_length[trajs]
-        offsets = np.concatenate(([0], np.cumsum(lengths)))
-        picks = np.sort(rng.integers(0, offsets[-1], size=n))
-        which = np.searchsorted(offsets, picks, side="right") - 1
-        return self.traj_start[trajs][which] + picks - offsets[which]
+        if np.all(weights == weights[0]):
+            offsets = np.concatenate(([0], np.cumsum(lengths)))
+            picks = np.sort(rng.integers(0, offsets[-1], size=n))
+            which = np.searchsorted(offsets, picks, side="right") - 1
+            return self.traj_start[trajs][which] + picks - offsets[which]
+        mass = np.concatenate(([0.0], np.cumsum(weights * lengths)))
+        u = np.sort(rng.random(n)) * mass[-1]
+        which = np.minimum(np.searchsorted(mass, u, side="right") - 1, len(trajs) - 1)
+        step = np.minimum(((u - mass[which]) / weights[which]).astype(np.int64), lengths[which] - 1)
+        return self.traj_start[trajs][which] + step
 
     def common_length(self, trajs, task):
         """The length T shared by the trajectories `trajs` (whole-trajectory batches need one T)."""
@@ -208,33 +228,37 @@ class MultiTaskBuffer:
     def sample_transitions(self, task, n, rng):
         """RL batch: n transitions uniformly over the RL window (long, short: ALL stored transitions)."""
         storage = self.storage(task, n)
-        trajs = storage.rl_trajectories(self.memory)
-        if storage.size == 0 or (trajs is not None and len(trajs) == 0):
+        window = storage.rl_trajectories(self.memory)
+        if storage.size == 0 or (window is not None and len(window[0]) == 0):
             raise ValueError(f"task {task}: no stored transitions in the {self.memory}-memory RL window")
-        if trajs is None:  # every stored transition, including those of partly evicted trajectories
+        if window is None:  # every stored transition, including those of partly evicted trajectories
             newest = storage.num_added
             return storage.gather(rng.integers(newest - storage.size, newest, size=n))
-        return storage.gather(storage.sample_from(trajs, n, rng))
+        return storage.gather(storage.sample_from(*window, n, rng))
 
     def sample_context(self, task, n, rng):
-        """Inference batch: n transitions uniformly over the window, returned in collection order."""
+        """Inference batch: n transitions from the window (uniformly for a 0/1 window), in collection order."""
         storage = self.storage(task, n)
-        return storage.gather(storage.sample_from(self.nonempty_window(task), n, rng))
+        return storage.gather(storage.sample_from(*self.nonempty_window(task), n, rng))
 
     def sample_trajectories(self, task, n, rng):
-        """Inference batch: n whole trajectories from the window (equal lengths), arrays [n, T, ...]."""
+        """Inference batch: n whole trajectories from the window (equal lengths; drawn with probability
+        proportional to their weights, uniformly for a 0/1 window), arrays [n, T, ...]."""
         storage = self.storage(task, n)
-        trajs = self.nonempty_window(task)
+        trajs, weights = self.nonempty_window(task)
         length = storage.common_length(trajs, task)
-        chosen = trajs[rng.integers(0, len(trajs), size=n)]
+        if np.all(weights == weights[0]):
+            chosen = trajs[rng.integers(0, len(trajs), size=n)]
+        else:
+            chosen = trajs[rng.choice(len(trajs), size=n, p=weights / weights.sum())]
         return storage.gather(storage.traj_start[chosen][:, None] + np.arange(length))
 
     def nonempty_window(self, task):
-        trajs = self.storage(task).window(self.memory)
+        trajs, weights = self.storage(task).window(self.memory)
         if len(trajs) == 0:
             raise ValueError(f"task {task}: the {self.memory}-memory inference window is empty "
                              "(no for_inference data since the last start_collection?)")
-        return trajs
+        return trajs, weights
 
     def relabel(self, task, function):
         """Rewrite stored data in place: `function` gets every fully stored trajectory of the task (any
@@ -270,4 +294,4 @@ class MultiTaskBuffer:
 
     def num_inference_transitions(self, task):
         storage = self.storage(task)
-        return int(storage.traj_length[storage.window(self.memory)].sum())
+        return int(storage.traj_length[storage.window(self.memory)[0]].sum())

@@ -66,7 +66,9 @@ def parse_args(argv=None):
     p.add_argument("--hidden", type=int_in(1, 4096), default=128, help="width of the SAC networks")
     p.add_argument("--encoder-hidden", type=int_in(1, 4096), default=128, help="width of the context encoder")
     # SAC and the KL term
-    p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of every network")
+    p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor and alpha")
+    p.add_argument("--critic-lr", type=positive_float,
+                   help="Adam learning rate of the critics and the encoder they train (default: --lr)")
     p.add_argument("--gamma", type=positive_float, help="discount (per-env default)")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
     p.add_argument("--reward-scale", type=positive_float, help="reward multiplier in the critic (per-env default)")
@@ -401,7 +403,7 @@ def main(argv=None):
     agent = Agent(obs_dim, act_dim, args).to(args.device)
     optimizers = {
         "critic_and_encoder": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters()),
-                                               lr=args.lr),
+                                               lr=args.lr if args.critic_lr is None else args.critic_lr),
         "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
         "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
     }

@@ -64,7 +64,8 @@ def parse_args(argv=None):
     p.add_argument("--hidden", type=int_in(1, 4096), default=128, help="width of the SAC networks")
     p.add_argument("--encoder-hidden", type=int_in(1, 4096), default=128, help="GRU hidden size")
     # SAC and the ELBO
-    p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor, critic and alpha")
+    p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor and alpha")
+    p.add_argument("--critic-lr", type=positive_float, help="Adam learning rate of the critics (default: --lr)")
     p.add_argument("--vae-lr", type=positive_float, default=1e-3, help="Adam learning rate of encoder and decoder")
     p.add_argument("--gamma", type=positive_float, help="discount (per-env default)")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
@@ -405,7 +406,7 @@ def main(argv=None):
     obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
     agent = Agent(obs_dim, act_dim, args).to(args.device)
     optimizers = {
-        "critic": torch.optim.Adam(agent.critic.parameters(), lr=args.lr),
+        "critic": torch.optim.Adam(agent.critic.parameters(), lr=args.lr if args.critic_lr is None else args.critic_lr),
         "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
         "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
         "vae": torch.optim.Adam(list(agent.encoder.parameters()) + list(agent.decoder.parameters()), lr=args.vae_lr),

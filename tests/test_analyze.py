@@ -118,9 +118,9 @@ def test_summary_holds_the_planted_numbers(output):
     rows = summary_rows(text)
     pearl = rows[("point", "pearl", "long", "default")]
     assert "| 0, 1 |" in pearl  # two seeds (their threads and out differ: bookkeeping, not a setting)
-    assert pearl.count("0.30 ± 0.10") == 5  # success 0.2 and 0.4 in every episode
-    for k in range(5):  # returns k+1 and k+3: mean k+2, std 1
-        assert f"{k + 2:.2f} ± 1.00" in pearl
+    assert pearl.count("0.30 ± 0.14") == 5  # success 0.2 and 0.4 in every episode: sample std 0.1 * sqrt(2)
+    for k in range(5):  # returns k+1 and k+3: mean k+2, sample std sqrt(2)
+        assert f"{k + 2:.2f} ± 1.41" in pearl
     varibad = rows[("point", "varibad", "short", "default")]
     assert varibad.count("0.50 ± 0.00") == 5 and "50.00 ± 0.00" in varibad
     cheetah = rows[("cheetah", "pearl", "long", "default")]
@@ -179,7 +179,8 @@ def test_summary_lists_every_run_with_its_cost(output):
 
 
 def test_ablations_are_grouped_apart_and_named(tmp_path):
-    """Runs that differ in a config value (not the seed, not bookkeeping) are separate groups, named by it."""
+    """Runs that differ in a config value (not the seed, not bookkeeping) are separate groups, named by it;
+    on a tie between values the flag's default is the common one, so its group is "default"."""
     runs = tmp_path / "runs"
     for seed in (0, 1):
         make_run(runs, "point", "varibad", "long", seed, 0.8, [1] * 5, stale_beliefs=False, kl_weight=0.01)
@@ -188,7 +189,7 @@ def test_ablations_are_grouped_apart_and_named(tmp_path):
     out = tmp_path / "figures"
     assert analyze.main([str(runs), "--out", str(out)]) == 0
     rows = summary_rows((out / "summary.md").read_text(encoding="utf-8"))
-    assert rows[("point", "varibad", "long", "stale_beliefs=False")].count("0.80 ± 0.00") == 5
+    assert rows[("point", "varibad", "long", "default")].count("0.80 ± 0.00") == 5
     assert rows[("point", "varibad", "long", "stale_beliefs=True")].count("0.20 ± 0.00") == 5
     assert ("point", "pearl", "long", "default") in rows
     assert (out / "behaviour_point_varibad_long_stale_beliefs=True.png").stat().st_size > 0
@@ -359,6 +360,18 @@ def test_groups_are_named_by_their_departure_from_the_most_common_setting(tmp_pa
     assert len(rows) == 3  # the header and the two groups
 
 
+def test_a_flag_only_newer_runs_record_is_a_setting_when_they_depart_from_its_default(tmp_path):
+    """Runs from before --oracle existed lack the key: they ran without it, so the oracle runs that record
+    oracle=True form their own group however many there are, and runs recording the default pool with them."""
+    for seed in (0, 1, 2):
+        make_run(tmp_path, "point", "pearl", "short", seed, 0.4, [1] * 5)  # older: no "oracle" key
+        make_run(tmp_path, "point", "pearl", "short", seed, 1.0, [1] * 5, oracle=True)
+    make_run(tmp_path, "point", "pearl", "short", 3, 0.4, [1] * 5, oracle=False)
+    groups = analyze.group_runs(analyze.load_runs(tmp_path)[0])
+    assert {key: [run["seed"] for run in runs] for key, runs in groups.items()} == {
+        ("point", "pearl", "short", ""): [0, 1, 2, 3], ("point", "pearl", "short", "oracle=True"): [0, 1, 2]}
+
+
 @pytest.mark.parametrize("trained_episodes, shaded", [(2, True), (5, False)])
 def test_adaptation_shades_varibads_trained_horizon(tmp_path, monkeypatch, trained_episodes, shaded):
     """Test episodes past VariBAD's training rollouts are shaded apart; none when it trained on all 5."""
@@ -478,7 +491,7 @@ def test_oracle_runs_are_the_ceiling_and_stay_out_of_the_tsne(tmp_path, capsys, 
     assert "oracle=True" in summary  # its own group, with its own rows
     key = ("point", "pearl", "short", "oracle=True")
     assert analyze.is_oracle(key) and analyze.group_label(key) == "oracle ceiling (pearl / short)"
-    assert analyze.style(key, {key: []})["color"] == "black"
+    assert analyze.style(key, ["short"])["color"] == "black"
     tsne_panels = len(embedded) - 4  # latent_order also fills the per-run table: 4 runs
     assert tsne_panels == 1, embedded  # the t-SNE shows the inferring group only
 
@@ -516,7 +529,7 @@ def test_verdicts_pair_memories_of_one_algorithm_and_use_scipys_intervals(tmp_pa
     assert algorithms["label"] == "supported"
     analyze.write_verdicts(groups, tmp_path / "verdicts.md")
     text = (tmp_path / "verdicts.md").read_text(encoding="utf-8")
-    assert "| 2 | point | success (ep 1-5) | pearl short − pearl long | a better (higher) |" in text
+    assert "| 2 | point | success (ep 1-5) | pearl short − long | a better (higher) |" in text
     assert ("2", "cheetah") not in rows  # no runs, no row
 
 

@@ -431,8 +431,57 @@ def test_relabel_rewrites_every_fully_stored_trajectory():
 # ---------------------------------------------------------------------------------------------
 
 
-def test_memory_modes_listed():
-    assert MEMORY_MODES == ("long", "short", "short-all")
+def test_the_study_memory_modes_are_listed():
+    """The study's modes are there (an assignment may add more)."""
+    assert {"long", "short", "short-all"} <= set(MEMORY_MODES)
+
+
+def test_a_01_window_draws_exactly_the_uniform_sample():
+    """The memory modes keep their random draws: with a 0/1 window, sample_context draws one integer per
+    transition, uniformly over the window's transitions (the rule written out here)."""
+    buf = MultiTaskBuffer(1, memory="long")
+    feed = Feeder(buf)
+    for round_id, T in enumerate([10, 7, 12]):
+        buf.start_collection(0)
+        feed.add(0, T=T, round_id=round_id)
+    draws = np.sort(rng(3).integers(0, 29, size=50))  # 29 transitions in the window, in collection order
+    np.testing.assert_array_equal(buf.sample_context(0, 50, rng(3))["serial"], draws)
+
+
+def newer_rounds_more_likely(memory, rounds, for_inference, current_round):
+    """An assignment's window: every round of inference data, a round k rounds old weighted 0.5**k."""
+    return for_inference * 0.5 ** (current_round - rounds)
+
+
+def test_a_weighted_window_samples_newer_rounds_more_often(monkeypatch):
+    """Weights instead of a mask: the latest round is drawn about twice as often per transition as the one
+    before it and four times as often as the one before that; RL-only data is never drawn."""
+    import buffers
+    monkeypatch.setattr(buffers, "inference_window", newer_rounds_more_likely)
+    buf = MultiTaskBuffer(1, memory="long")
+    feed = Feeder(buf)
+    for round_id in range(3):
+        buf.start_collection(0)
+        feed.add(0, T=20, round_id=round_id)
+        feed.add(0, T=20, round_id=round_id, for_inference=False)
+    batch = buf.sample_context(0, 70_000, rng())
+    assert_rows_consistent(batch)
+    assert set(batch["kind"]) == {1}
+    counts = np.bincount(batch["round"], minlength=3)
+    np.testing.assert_allclose(counts / counts.sum(), [1 / 7, 2 / 7, 4 / 7], atol=0.01)
+    assert buf.num_inference_transitions(0) == 60  # weight > 0: in the window
+    trajectories = buf.sample_trajectories(0, 7_000, rng())["round"][:, 0]
+    np.testing.assert_allclose(np.bincount(trajectories, minlength=3) / 7_000, [1 / 7, 2 / 7, 4 / 7], atol=0.02)
+
+
+def test_a_window_with_a_negative_weight_is_refused(monkeypatch):
+    import buffers
+    monkeypatch.setattr(buffers, "inference_window", lambda memory, rounds, for_inference, current: rounds - 5.0)
+    buf = MultiTaskBuffer(1)
+    buf.start_collection(0)
+    Feeder(buf).add(0)
+    with pytest.raises(ValueError, match="one finite weight >= 0 per trajectory"):
+        buf.sample_context(0, 4, rng())
 
 
 def test_short_all_rl_batch_and_window_see_only_the_latest_round():

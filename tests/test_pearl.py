@@ -140,12 +140,12 @@ def test_per_env_defaults_apply_where_no_flag_is_given():
     assert (flagged.eval_every, flagged.iterations) == (5, 7)
 
 
-def test_spec_name_updates_per_iter_sets_the_same_setting():
+def test_the_short_flag_updates_per_iter_sets_the_same_setting():
     """PEARL's gradient steps have a second, shorter flag `--updates-per-iter`; both spellings set one value."""
-    _, spec_name = pearl.parse_args(["--env", "point", "--updates-per-iter", "7"])
+    _, short_name = pearl.parse_args(["--env", "point", "--updates-per-iter", "7"])
     _, long_name = pearl.parse_args(["--env", "point", "--rl-updates-per-iter", "7"])
-    assert spec_name.rl_updates_per_iter == long_name.rl_updates_per_iter == 7
-    assert "updates_per_iter" not in vars(spec_name)  # one config.json key, so plan matches old runs
+    assert short_name.rl_updates_per_iter == long_name.rl_updates_per_iter == 7
+    assert "updates_per_iter" not in vars(short_name)  # one config.json key, so plan matches old runs
 
 
 @pytest.mark.parametrize("memory", ["short", "short-all", "long"])
