@@ -16,7 +16,7 @@ the default as if it were another seed; each group is named by those values. Wri
 Success is "the goal region was reached" (point, ant) or "the velocity band was held over the episode's
 second half" (cheetah, whose mean |v - v*| there is the separate `speed_error`); the ant also gets
 `final_distance`, the distance to the goal at an episode's last step (standing still: 1). Half-written run
-folders are skipped with a message on stderr. `plan` prints one command per (seed, env, algo, memory)
+folders are skipped with a message (analyze.py reports on stdout, errors on stderr). `plan` prints one command per (seed, env, algo, memory)
 cell that has no finished run under --results yet (one whose settings equal what the cell's command
 resolves to with today's defaults), for xargs, GNU parallel or a Slurm array.
 """
@@ -24,6 +24,7 @@ import argparse
 import contextlib
 import csv
 import errno
+import functools
 import hashlib
 import importlib
 import io
@@ -77,7 +78,7 @@ DPI = 100
 
 
 def log(message):
-    print(message, file=sys.stderr)
+    print(message, flush=True)  # progress and skipped folders; usage errors go to stderr (argparse)
 
 
 def metric_label(env):
@@ -242,10 +243,13 @@ def load_run(folder):
                 curve=read_eval_rows(rows), adaptation=adaptation, **cost)
 
 
-def flag_defaults(algo):
-    """{config key: its flag's default} from the script's own parser: what a run had before the flag existed."""
-    parser, _ = importlib.import_module(algo).parse_args([])
-    return {action.dest: action.default for action in parser._actions}
+@functools.cache
+def flag_defaults(algo, env):
+    """{config key: the value a run of `env` resolves it to today when the flag is not given}, from the
+    script's own parse_args: what a run had before the flag existed."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        _, args = importlib.import_module(algo).parse_args(["--env", env])
+    return vars(args)
 
 
 def group_runs(runs):
@@ -260,7 +264,7 @@ def group_runs(runs):
     groups = defaultdict(list)
     for (env, algo), members in families.items():
         keys = sorted({key for run in members for key in run["config"]} - BOOKKEEPING - {"env", "algo", "memory"})
-        defaults = flag_defaults(algo)
+        defaults = flag_defaults(algo, env)
 
         def value(run, key):
             return json.dumps(run["config"][key] if key in run["config"] else defaults.get(key))

@@ -10,6 +10,7 @@ Read top to bottom: hyperparameters, networks, losses, data collection, evaluati
 """
 
 import argparse
+import collections
 import contextlib
 import csv
 import errno
@@ -64,6 +65,7 @@ def parse_args(argv=None):
                    help="mlp: product of per-transition Gaussians; gru: a GRU over the context in order")
     p.add_argument("--latent-dim", type=int_in(1, 256), default=5, help="size of z")
     p.add_argument("--hidden", type=int_in(1, 4096), default=128, help="width of the SAC networks")
+    p.add_argument("--hidden-layers", type=int_in(1, 16), default=2, help="hidden layers of the SAC networks")
     p.add_argument("--encoder-hidden", type=int_in(1, 4096), default=128, help="width of the context encoder")
     # SAC and the KL term
     p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor and alpha")
@@ -73,7 +75,8 @@ def parse_args(argv=None):
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
     p.add_argument("--reward-scale", type=positive_float, help="reward multiplier in the critic (per-env default)")
     p.add_argument("--alpha", type=positive_float, help="entropy temperature (per-env default)")
-    p.add_argument("--autotune", action="store_true", help="learn alpha towards entropy -act_dim")
+    p.add_argument("--autotune", action=argparse.BooleanOptionalAction, default=False,
+                   help="learn alpha towards entropy -act_dim")
     p.add_argument("--kl-lambda", type=float, help="weight of KL(q(z|c) || N(0, I)) in the loss (per-env default)")
     p.add_argument("--dense-critic", action="store_true", help="critic learns from the dense reward (oyster)")
     p.add_argument("--oracle", action="store_true", help="the ceiling: policy and critics see the task's true "
@@ -123,8 +126,9 @@ def check_args(p, args):
 
 
 # ----------------------------------------------------------------------------- networks
-def mlp(in_dim, hidden, out_dim, layers=2):
-    dims = [in_dim] + [hidden] * layers
+def mlp(in_dim, widths, out_dim):
+    """Linear-ReLU layers of the given widths, then a linear output layer."""
+    dims = [in_dim, *widths]
     modules = []
     for a, b in zip(dims[:-1], dims[1:]):
         modules += [nn.Linear(a, b), nn.ReLU()]
@@ -141,14 +145,14 @@ def product_of_gaussians(mus, variances):
 class ContextEncoder(nn.Module):
     """q(z|c) from context transitions (s, a, r, s') of shape [tasks, N, ctx_dim] -> (mu, var) [tasks, latent]."""
 
-    def __init__(self, ctx_dim, hidden, latent_dim, kind):
+    def __init__(self, ctx_dim, width, latent_dim, kind):
         super().__init__()
         self.kind, self.latent_dim = kind, latent_dim
         if kind == "mlp":  # permutation-invariant: one Gaussian factor per transition
-            self.net = mlp(ctx_dim, hidden, 2 * latent_dim, layers=3)
+            self.net = mlp(ctx_dim, (width,) * 3, 2 * latent_dim)
         else:  # the paper's "RNN encoder": a GRU over the context in collection order
-            self.gru = nn.GRU(ctx_dim, hidden, batch_first=True)
-            self.head = nn.Linear(hidden, 2 * latent_dim)
+            self.gru = nn.GRU(ctx_dim, width, batch_first=True)
+            self.head = nn.Linear(width, 2 * latent_dim)
 
     def forward(self, context):
         if self.kind == "mlp":
@@ -167,9 +171,9 @@ def kl_to_standard_normal(mu, var):
 class Actor(nn.Module):
     """Tanh-Gaussian policy pi(a | s, z)."""
 
-    def __init__(self, in_dim, hidden, act_dim):
+    def __init__(self, in_dim, widths, act_dim):
         super().__init__()
-        self.net = mlp(in_dim, hidden, 2 * act_dim)
+        self.net = mlp(in_dim, widths, 2 * act_dim)
 
     def forward(self, x, deterministic=False):
         mean, log_std = self.net(x).chunk(2, dim=-1)
@@ -187,9 +191,9 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """Twin Q(s, a, z)."""
 
-    def __init__(self, in_dim, hidden):
+    def __init__(self, in_dim, widths):
         super().__init__()
-        self.q1, self.q2 = mlp(in_dim, hidden, 1), mlp(in_dim, hidden, 1)
+        self.q1, self.q2 = mlp(in_dim, widths, 1), mlp(in_dim, widths, 1)
 
     def forward(self, x):
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
@@ -200,9 +204,10 @@ class Agent(nn.Module):
         super().__init__()
         ctx_dim = 2 * obs_dim + act_dim + 1
         self.encoder = ContextEncoder(ctx_dim, args.encoder_hidden, args.latent_dim, args.encoder)
-        self.actor = Actor(obs_dim + args.latent_dim, args.hidden, act_dim)
-        self.critic = Critic(obs_dim + args.latent_dim + act_dim, args.hidden)
-        self.critic_target = Critic(obs_dim + args.latent_dim + act_dim, args.hidden)
+        widths = (args.hidden,) * args.hidden_layers
+        self.actor = Actor(obs_dim + args.latent_dim, widths, act_dim)
+        self.critic = Critic(obs_dim + args.latent_dim + act_dim, widths)
+        self.critic_target = Critic(obs_dim + args.latent_dim + act_dim, widths)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.log_alpha = nn.Parameter(torch.tensor(math.log(args.alpha)))
 
@@ -229,9 +234,9 @@ def sac_update(agent, optimizers, buffer, args, rng, target_entropy, train_tasks
     tasks = rng.choice(len(buffer.tasks), size=args.meta_batch, replace=False)
     if not args.oracle:
         context = stack_contexts([buffer.sample_context(t, args.context_size, rng) for t in tasks], args.device)
-    rl = [buffer.sample_transitions(t, args.batch_size, rng) for t in tasks]
-    rl = as_tensors({k: np.concatenate([b[k] for b in rl]) for k in rl[0]}, args.device)
-    reward = args.reward_scale * (rl["dense_reward"] if args.dense_critic else rl["reward"])
+    batch = [buffer.sample_transitions(t, args.batch_size, rng) for t in tasks]
+    batch = as_tensors({k: np.concatenate([b[k] for b in batch]) for k in batch[0]}, args.device)
+    reward = args.reward_scale * (batch["dense_reward"] if args.dense_critic else batch["reward"])
 
     if args.oracle:  # the ceiling: the true task parameters stand in for z, and nothing trains the encoder
         z, kl = oracle_z(train_tasks[tasks], args).repeat_interleave(args.batch_size, dim=0), torch.zeros(())
@@ -244,18 +249,18 @@ def sac_update(agent, optimizers, buffer, args, rng, target_entropy, train_tasks
     # Critic + encoder: soft Bellman error (the encoder learns through Q, PEARL eq. 2) plus the KL.
     # The time limit is not terminal: `done` (= terminated) is always 0, so we bootstrap at H.
     with torch.no_grad():
-        next_in = torch.cat([rl["next_obs"], z.detach()], -1)
+        next_in = torch.cat([batch["next_obs"], z.detach()], -1)
         next_action, next_log_prob = agent.actor(next_in)
         q1_next, q2_next = agent.critic_target(torch.cat([next_in, next_action], -1))
-        target = reward + args.gamma * (1 - rl["done"]) * (torch.min(q1_next, q2_next) - alpha * next_log_prob)
-    q1, q2 = agent.critic(torch.cat([rl["obs"], z, rl["action"]], -1))
+        target = reward + args.gamma * (1 - batch["done"]) * (torch.min(q1_next, q2_next) - alpha * next_log_prob)
+    q1, q2 = agent.critic(torch.cat([batch["obs"], z, batch["action"]], -1))
     q_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
     optimizers["critic_and_encoder"].zero_grad()
     (q_loss + args.kl_lambda * kl).backward()
     optimizers["critic_and_encoder"].step()
 
     # Actor: maximise min Q - alpha log pi with z detached (the actor does not train the encoder).
-    obs_z = torch.cat([rl["obs"], z.detach()], -1)
+    obs_z = torch.cat([batch["obs"], z.detach()], -1)
     action, log_prob = agent.actor(obs_z)
     q1_pi, q2_pi = agent.critic(torch.cat([obs_z, action], -1))
     actor_loss = (alpha * log_prob - torch.min(q1_pi, q2_pi)).mean()
@@ -318,7 +323,13 @@ def oracle_z(task_parameters, args):
     return F.pad(task_parameters, (0, args.latent_dim - task_parameters.shape[1]))
 
 
-def collection_z(agent, envs, tasks, buffer, source, args, rng):
+# A collection episode: where its z comes from, and whether its data joins the context (inference data).
+Phase = collections.namedtuple("Phase", "z_from for_inference")
+PRIOR_CONTEXT, POSTERIOR_CONTEXT = Phase("prior", True), Phase("posterior", True)
+RL_ONLY = Phase("posterior", False)  # oyster's RL-only episodes: the encoder never sees them
+
+
+def collection_z(agent, envs, tasks, buffer, z_from, args, rng):
     """z for one collection episode per task: from the prior, from the posterior of the task's inference
     window, or (--oracle) the task's true parameters."""
     if args.oracle:
@@ -327,7 +338,7 @@ def collection_z(agent, envs, tasks, buffer, source, args, rng):
     # Posterior episodes infer z from the task's window. Where the window is still empty (short memory
     # right after start_collection, with no prior episodes) the episode uses z ~ prior instead; oyster
     # starts the first episode of every collection phase from the prior (README, "Where we differ").
-    if source == "posterior":
+    if z_from == "posterior":
         ready = [i for i, task in enumerate(tasks) if buffer.num_inference_transitions(task) > 0]
         if ready:
             contexts = [buffer.sample_context(tasks[i], args.context_size, rng) for i in ready]
@@ -337,16 +348,16 @@ def collection_z(agent, envs, tasks, buffer, source, args, rng):
 
 
 def collect(agent, envs, tasks, buffer, phases, args, rng):
-    """Data for `tasks` (one env each), one episode per phase: ("prior" | "posterior", for_inference)."""
+    """Data for `tasks` (one env each), one episode per Phase in `phases`."""
     envs = envs[:len(tasks)]
     for env, task in zip(envs, tasks):
         env.set_task(env.train_tasks[task])
         buffer.start_collection(task)  # the memory acts here: short memory forgets the task's older context
-    for source, for_inference in phases:
-        z = collection_z(agent, envs, tasks, buffer, source, args, rng)
+    for phase in phases:
+        z = collection_z(agent, envs, tasks, buffer, phase.z_from, args, rng)
         episode = run_episode(agent, envs, z, deterministic=False, device=args.device)
         for i, task in enumerate(tasks):
-            buffer.add_trajectory(task, transitions(episode, i), for_inference=for_inference)
+            buffer.add_trajectory(task, transitions(episode, i), for_inference=phase.for_inference)
     return len(tasks) * len(phases) * envs[0].max_episode_steps
 
 
@@ -409,9 +420,9 @@ def main(argv=None):
     }
     buffer = MultiTaskBuffer(len(train_tasks), memory=args.memory, capacity=args.buffer_capacity)
     target_entropy = -float(act_dim)
-    initial_phases = [("prior", True)] * args.initial_episodes
-    phases = [("prior", True)] * args.prior_episodes + [("posterior", True)] * args.posterior_episodes
-    phases += [("posterior", False)] * args.rl_episodes  # RL-only: kept out of the context (oyster)
+    initial_phases = [PRIOR_CONTEXT] * args.initial_episodes
+    phases = [PRIOR_CONTEXT] * args.prior_episodes + [POSTERIOR_CONTEXT] * args.posterior_episodes
+    phases += [RL_ONLY] * args.rl_episodes
     eval_metrics = {"return": "returns", **{key: key for key in envs[0].episode_metric_keys}}  # column: result key
 
     trained = (agent, optimizers, buffer, rng, envs)  # what a checkpoint holds, with the counters in `loop`
@@ -547,14 +558,19 @@ def finish_parsing(p, argv):
     return args
 
 
+# Flags added after the first checkpointed runs: a config from before lacks them, and its run had their default.
+ADDED_LATER = ("critic_lr", "hidden_layers")
+
+
 def checked_config(p, config, source):
     """A config read from a file, checked as the command line would be: the parser's own types, bounds and
     choices for every value, then check_args."""
     actions = [action for action in p._actions if action.dest != "help"]
-    missing = [action.dest for action in actions if action.dest not in config and action.default is not None]
+    missing = [action.dest for action in actions if action.dest not in config and action.default is not None
+               and action.dest not in ADDED_LATER]
     if missing:
         p.error(f"{source}: the recorded config lacks {', '.join(missing)}")
-    values = {action.dest: config.get(action.dest) for action in actions}
+    values = {action.dest: config.get(action.dest, action.default) for action in actions}
     for action in actions:
         value = values[action.dest]
         if value is None and action.default is None:

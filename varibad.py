@@ -62,6 +62,7 @@ def parse_args(argv=None):
     # Model
     p.add_argument("--latent-dim", type=int_in(1, 256), default=5, help="size of the belief's mean and log variance")
     p.add_argument("--hidden", type=int_in(1, 4096), default=128, help="width of the SAC networks")
+    p.add_argument("--hidden-layers", type=int_in(1, 16), default=2, help="hidden layers of the SAC networks")
     p.add_argument("--encoder-hidden", type=int_in(1, 4096), default=128, help="GRU hidden size")
     # SAC and the ELBO
     p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor and alpha")
@@ -118,8 +119,9 @@ def check_args(p, args):
 
 
 # ----------------------------------------------------------------------------- networks
-def mlp(in_dim, hidden, out_dim, layers=2):
-    dims = [in_dim] + ([hidden] * layers if isinstance(hidden, int) else list(hidden))
+def mlp(in_dim, widths, out_dim):
+    """Linear-ReLU layers of the given widths, then a linear output layer."""
+    dims = [in_dim, *widths]
     modules = []
     for a, b in zip(dims[:-1], dims[1:]):
         modules += [nn.Linear(a, b), nn.ReLU()]
@@ -129,13 +131,13 @@ def mlp(in_dim, hidden, out_dim, layers=2):
 class BeliefEncoder(nn.Module):
     """q(z | tau_:t): embeddings of (a, r, s') -> GRU -> (mu_t, log var_t). The prior q_0 is the zero hidden state."""
 
-    def __init__(self, obs_dim, act_dim, hidden, latent_dim):
+    def __init__(self, obs_dim, act_dim, width, latent_dim):
         super().__init__()
-        self.latent_dim, self.hidden_size = latent_dim, hidden
+        self.latent_dim, self.hidden_size = latent_dim, width
         self.embed_action, self.embed_reward = nn.Linear(act_dim, 16), nn.Linear(1, 16)
         self.embed_state = nn.Linear(obs_dim, 32)
-        self.gru = nn.GRU(16 + 16 + 32, hidden, batch_first=True)
-        self.head = nn.Linear(hidden, 2 * latent_dim)
+        self.gru = nn.GRU(16 + 16 + 32, width, batch_first=True)
+        self.head = nn.Linear(width, 2 * latent_dim)
 
     def embed(self, action, reward, next_obs):
         parts = [self.embed_action(action), self.embed_reward(reward[..., None]), self.embed_state(next_obs)]
@@ -176,9 +178,9 @@ def gaussian_kl(mu_q, logvar_q, mu_p, logvar_p):
 class Actor(nn.Module):
     """Tanh-Gaussian policy pi(a | s, belief)."""
 
-    def __init__(self, in_dim, hidden, act_dim):
+    def __init__(self, in_dim, widths, act_dim):
         super().__init__()
-        self.net = mlp(in_dim, hidden, 2 * act_dim)
+        self.net = mlp(in_dim, widths, 2 * act_dim)
 
     def forward(self, x, deterministic=False):
         mean, log_std = self.net(x).chunk(2, dim=-1)
@@ -196,9 +198,9 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """Twin Q(s, belief, a)."""
 
-    def __init__(self, in_dim, hidden):
+    def __init__(self, in_dim, widths):
         super().__init__()
-        self.q1, self.q2 = mlp(in_dim, hidden, 1), mlp(in_dim, hidden, 1)
+        self.q1, self.q2 = mlp(in_dim, widths, 1), mlp(in_dim, widths, 1)
 
     def forward(self, x):
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
@@ -210,9 +212,10 @@ class Agent(nn.Module):
         belief_dim = 2 * args.latent_dim
         self.encoder = BeliefEncoder(obs_dim, act_dim, args.encoder_hidden, args.latent_dim)
         self.decoder = RewardDecoder(obs_dim, act_dim, args.latent_dim)
-        self.actor = Actor(obs_dim + belief_dim, args.hidden, act_dim)
-        self.critic = Critic(obs_dim + belief_dim + act_dim, args.hidden)
-        self.critic_target = Critic(obs_dim + belief_dim + act_dim, args.hidden)
+        widths = (args.hidden,) * args.hidden_layers
+        self.actor = Actor(obs_dim + belief_dim, widths, act_dim)
+        self.critic = Critic(obs_dim + belief_dim + act_dim, widths)
+        self.critic_target = Critic(obs_dim + belief_dim + act_dim, widths)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.log_alpha = nn.Parameter(torch.tensor(math.log(args.alpha)))
 
@@ -249,19 +252,19 @@ def sac_update(agent, optimizers, buffer, args, rng, target_entropy):
     """One SAC step on s + stored belief for a meta-batch of train tasks (belief fixed: no RL gradient
     reaches the encoder, as in VariBAD)."""
     tasks = rng.choice(len(buffer.tasks), size=args.meta_batch, replace=False)
-    rl = [buffer.sample_transitions(t, args.batch_size, rng) for t in tasks]
-    rl = as_tensors({k: np.concatenate([b[k] for b in rl]) for k in rl[0]}, args.device)
+    batch = [buffer.sample_transitions(t, args.batch_size, rng) for t in tasks]
+    batch = as_tensors({k: np.concatenate([b[k] for b in batch]) for k in batch[0]}, args.device)
     alpha = agent.log_alpha.exp().detach()
-    state = torch.cat([rl["obs"], rl["belief"]], -1)
-    next_state = torch.cat([rl["next_obs"], rl["next_belief"]], -1)
+    state = torch.cat([batch["obs"], batch["belief"]], -1)
+    next_state = torch.cat([batch["next_obs"], batch["next_belief"]], -1)
 
     # Critic: soft Bellman error; `done` (= terminated) is always 0, so we bootstrap at the time limit
     # and across the episodes of a BAMDP rollout.
     with torch.no_grad():
         next_action, next_log_prob = agent.actor(next_state)
         q1_next, q2_next = agent.critic_target(torch.cat([next_state, next_action], -1))
-        target = rl["reward"] + args.gamma * (1 - rl["done"]) * (torch.min(q1_next, q2_next) - alpha * next_log_prob)
-    q1, q2 = agent.critic(torch.cat([state, rl["action"]], -1))
+        target = batch["reward"] + args.gamma * (1 - batch["done"]) * (torch.min(q1_next, q2_next) - alpha * next_log_prob)
+    q1, q2 = agent.critic(torch.cat([state, batch["action"]], -1))
     q_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
     optimizers["critic"].zero_grad()
     q_loss.backward()
@@ -349,7 +352,7 @@ def rollout(agent, envs, num_episodes, device, deterministic=False, random_actio
     return {key: np.asarray(value, np.float32).swapaxes(0, 1) for key, value in steps.items()}
 
 
-def collect(agent, envs, tasks, buffer, args, num_rollouts, random_actions=False):
+def collect(agent, envs, tasks, buffer, num_rollouts, args, random_actions=False):
     """`num_rollouts` BAMDP rollouts per task (one env each), each stored as one trajectory."""
     for env, task in zip(envs, tasks):
         env.set_task(env.train_tasks[task])
@@ -363,6 +366,7 @@ def collect(agent, envs, tasks, buffer, args, num_rollouts, random_actions=False
 
 
 # ----------------------------------------------------------------------------- evaluation
+@torch.no_grad()
 def adaptation_test(agent, test_envs, runs, num_episodes, device):
     """Meta-test: one rollout of `num_episodes` episodes from the prior belief, updated
     every step and carried across all episodes. `test_envs` holds tasks x runs envs (task-major,
@@ -426,10 +430,10 @@ def main(argv=None):
             if iteration == 0:
                 for first in range(0, len(train_tasks), len(envs)):
                     tasks = list(range(first, min(first + len(envs), len(train_tasks))))
-                    loop["env_steps"] += collect(agent, envs, tasks, buffer, args, args.initial_rollouts,
+                    loop["env_steps"] += collect(agent, envs, tasks, buffer, args.initial_rollouts, args,
                                                  random_actions=True)
             tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
-            loop["env_steps"] += collect(agent, envs, tasks, buffer, args, args.rollouts_per_task)
+            loop["env_steps"] += collect(agent, envs, tasks, buffer, args.rollouts_per_task, args)
 
             losses = mean_losses([sac_update(agent, optimizers, buffer, args, rng, target_entropy)
                                   for _ in range(args.rl_updates_per_iter)])
@@ -554,14 +558,19 @@ def finish_parsing(p, argv):
     return args
 
 
+# Flags added after the first checkpointed runs: a config from before lacks them, and its run had their default.
+ADDED_LATER = ("critic_lr", "hidden_layers")
+
+
 def checked_config(p, config, source):
     """A config read from a file, checked as the command line would be: the parser's own types, bounds and
     choices for every value, then check_args."""
     actions = [action for action in p._actions if action.dest != "help"]
-    missing = [action.dest for action in actions if action.dest not in config and action.default is not None]
+    missing = [action.dest for action in actions if action.dest not in config and action.default is not None
+               and action.dest not in ADDED_LATER]
     if missing:
         p.error(f"{source}: the recorded config lacks {', '.join(missing)}")
-    values = {action.dest: config.get(action.dest) for action in actions}
+    values = {action.dest: config.get(action.dest, action.default) for action in actions}
     for action in actions:
         value = values[action.dest]
         if value is None and action.default is None:

@@ -297,7 +297,7 @@ def bench_pearl(args):
             rng = np.random.default_rng(0)
             tasks = list(range(len(env_pool[0].train_tasks)))
             for first in range(0, len(tasks), len(env_pool)):
-                pearl.collect(agent, env_pool, tasks[first:first + len(env_pool)], buffer, [("prior", True)], cfg, rng)
+                pearl.collect(agent, env_pool, tasks[first:first + len(env_pool)], buffer, [pearl.PRIOR_CONTEXT], cfg, rng)
             optimizers = {
                 "critic_and_encoder": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters())),
                 "actor": torch.optim.Adam(agent.actor.parameters()), "alpha": torch.optim.Adam([agent.log_alpha])}
@@ -326,7 +326,7 @@ def bench_varibad(args):
             rng = np.random.default_rng(0)
             tasks = list(range(len(env_pool[0].train_tasks)))
             for first in range(0, len(tasks), len(env_pool)):
-                varibad.collect(agent, env_pool, tasks[first:first + len(env_pool)], buffer, cfg, 1, random_actions=True)
+                varibad.collect(agent, env_pool, tasks[first:first + len(env_pool)], buffer, 1, cfg, random_actions=True)
             optimizers = {"critic": torch.optim.Adam(agent.critic.parameters()),
                           "actor": torch.optim.Adam(agent.actor.parameters()),
                           "alpha": torch.optim.Adam([agent.log_alpha]),

@@ -246,8 +246,9 @@ def test_half_written_runs_are_skipped_with_a_message(tmp_path, capsys):
 
     out = tmp_path / "figures"
     assert analyze.main([str(runs), "--out", str(out)]) == 0
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
+    captured = capsys.readouterr()  # analyze.py reports on stdout
+    err = captured.out
+    assert "Traceback" not in captured.err
     assert f"skipping {no_npz}: no adaptation.npz" in err
     assert f"skipping {empty}: progress.csv is empty" in err
     assert f"skipping {bad_config}: config.json unreadable" in err
@@ -282,8 +283,8 @@ def test_runs_dir_without_valid_runs_exits_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         analyze.main([str(tmp_path)])
     assert exit_info.value.code == 2
-    err = capsys.readouterr().err
-    assert "no adaptation.npz" in err and "none of the 1 run folder(s)" in err
+    captured = capsys.readouterr()
+    assert "no adaptation.npz" in captured.out and "none of the 1 run folder(s)" in captured.err
 
 
 def test_command_line_exit_code(tmp_path):
@@ -425,8 +426,9 @@ def test_runs_with_wrong_types_or_shapes_are_skipped_with_a_reason(tmp_path, cap
         arrays[key] = np.concatenate([arrays[key], arrays[key][..., :1]], axis=-1)  # a third coordinate
         np.savez(odd[key] / "adaptation.npz", **arrays)
     assert analyze.main([str(runs), "--out", str(tmp_path / "figures")]) == 0
-    err = capsys.readouterr().err
-    assert "Traceback" not in err and "found 1 runs in 1 groups" in err
+    captured = capsys.readouterr()
+    err = captured.out
+    assert "Traceback" not in captured.err and "found 1 runs in 1 groups" in err
     assert f"skipping {nan_time}: progress.csv's last row has env_steps 6000.0 and wall_time_s nan" in err
     assert f'skipping {string_field}: config.json has episodes_per_task = "2", expected an integer >= 0' in err
     assert f'skipping {string_seed}: config.json has seed = "3"' in err

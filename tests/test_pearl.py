@@ -166,7 +166,7 @@ def test_gru_encoder_is_order_sensitive_and_runs(tmp_path):
     """The GRU encoder reads the context in order; a tiny run with it completes."""
     run_dir = pearl.main(TINY + ["--env", "point", "--encoder", "gru", "--out", str(tmp_path)])
     assert np.isfinite(np.load(run_dir / "adaptation.npz")["latents"]).all()
-    encoder = pearl.ContextEncoder(ctx_dim=7, hidden=8, latent_dim=5, kind="gru")
+    encoder = pearl.ContextEncoder(ctx_dim=7, width=8, latent_dim=5, kind="gru")
     context = torch.randn(3, 10, 7)
     mu, var = encoder(context)
     mu_reversed, _ = encoder(context.flip(1))

@@ -94,7 +94,7 @@ def test_refresh_beliefs_recomputes_stored_beliefs_with_the_current_encoder():
     envs = [make_env("point", seed=0), make_env("point", seed=1)]
     _, args = varibad.parse_args(["--env", "point"])
     for _ in range(2):
-        varibad.collect(agent, envs, [0, 1], buffer, args, 1)
+        varibad.collect(agent, envs, [0, 1], buffer, 1, args)
     with torch.no_grad():
         for p in agent.encoder.parameters():
             p.add_(0.1 * torch.randn_like(p))
@@ -118,7 +118,7 @@ def test_elbo_is_finite_and_decreases_on_a_fixed_batch():
     buffer = MultiTaskBuffer(4, memory="long")
     envs = [make_env("point-dense", seed=i) for i in range(4)]
     _, args = varibad.parse_args(["--episodes-per-task", "1"])
-    varibad.collect(agent, envs, [0, 1, 2, 3], buffer, args, 1, random_actions=True)
+    varibad.collect(agent, envs, [0, 1, 2, 3], buffer, 1, args, random_actions=True)
     rng = np.random.default_rng(0)
     batch = varibad.as_tensors({k: np.concatenate([buffer.sample_trajectories(t, 2, rng)[k] for t in range(4)])
                                 for k in ("obs", "action", "reward", "next_obs")}, "cpu")
