@@ -16,9 +16,9 @@ the default as if it were another seed; each group is named by those values. Wri
 Success is "the goal region was reached" (point, ant) or "the velocity band was held over the episode's
 second half" (cheetah, whose mean |v - v*| there is the separate `speed_error`); the ant also gets
 `final_distance`, the distance to the goal at an episode's last step (standing still: 1). Half-written run
-folders are skipped with a message (analyze.py reports on stdout, errors on stderr). `plan` prints one command per (seed, env, algo, memory)
-cell that has no finished run under --results yet (one whose settings equal what the cell's command
-resolves to with today's defaults), for xargs, GNU parallel or a Slurm array.
+folders are skipped with a message (reports go to stdout, errors to stderr). `plan` prints one command per
+(seed, env, algo, memory) cell that has no finished run under --results yet (one whose settings equal what
+the cell's command resolves to with today's defaults), for xargs, GNU parallel or a Slurm array.
 """
 import argparse
 import contextlib

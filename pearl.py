@@ -429,7 +429,7 @@ def main(argv=None):
     loop = dict(iteration=0, checkpoint=0, env_steps=0, updates=0, rows=[])
     with one_line_stops(lambda: resume_hint(loop, args)):
         run_dir = start_run(parser, args, argv, checkpoint, loop, trained)
-        start = clock_start(loop)
+        elapsed = run_clock(loop)
         for iteration in range(loop["iteration"], args.iterations):
             # Data collection (oyster): at iteration 0 every train task gets prior episodes, so that every
             # task has context; then each iteration a few tasks get prior, posterior and RL-only episodes.
@@ -444,7 +444,7 @@ def main(argv=None):
                                   for _ in range(args.rl_updates_per_iter)])
             loop["updates"] += args.rl_updates_per_iter
             row = dict(iteration=iteration, env_steps=loop["env_steps"], updates=loop["updates"],
-                       wall_time_s=round(time.time() - start, 2), **losses,
+                       **elapsed(), **losses,
                        inference_window_max=max(map(buffer.num_inference_transitions, range(len(train_tasks)))))
             stop_if_diverged(run_dir, loop, row, agent, losses, args)
             if (iteration + 1) % args.eval_every == 0 or iteration == args.iterations - 1:
@@ -801,9 +801,12 @@ def stop_if_diverged(run_dir, loop, row, agent, losses, args):
         sys.exit(f"error: non-finite {bad[0]} at iteration {row['iteration']}; stopping (run folder {run_dir} kept)")
 
 
-def clock_start(loop):
-    """time.time() at which the run would have started: a resumed run's clock goes on from its last row."""
-    return time.time() - (loop["rows"][-1]["wall_time_s"] if loop["rows"] else 0.0)
+def run_clock(loop):
+    """elapsed() -> the wall_time_s and cpu_time_s (this process's CPU seconds, every thread) of a progress
+    row; a resumed run's clocks go on from its last row."""
+    last = loop["rows"][-1] if loop["rows"] else {}
+    wall, cpu = time.time() - last.get("wall_time_s", 0.0), time.process_time() - last.get("cpu_time_s", 0.0)
+    return lambda: dict(wall_time_s=round(time.time() - wall, 2), cpu_time_s=round(time.process_time() - cpu, 2))
 
 
 def resume_hint(loop, args):

@@ -1,7 +1,7 @@
 """Both algorithm files: checkpoints, --resume, Ctrl-C / SIGTERM and a full disk.
 
 A run killed between two checkpoints and resumed is identical to the same run left alone (every
-progress.csv column but the wall time, every adaptation.npz array); a finished run extended from N to M
+progress.csv column but the clocks, every adaptation.npz array); a finished run extended from N to M
 iterations equals a straight M-iteration run; signals and failed writes end with one line.
 """
 
@@ -52,12 +52,13 @@ def assert_same_npz(path_a, path_b):
 
 
 def assert_same_run(a, b):
-    """Every progress.csv column but the wall time, and every adaptation.npz array, are identical."""
+    """Every progress.csv column but the clocks, and every adaptation.npz array, are identical."""
     rows_a, rows_b = read_progress(a), read_progress(b)
     assert [r["iteration"] for r in rows_b] == [str(i) for i in range(len(rows_a))]  # no row twice, none missing
     assert list(rows_a[0]) == list(rows_b[0])
     for row_a, row_b in zip(rows_a, rows_b):
-        assert {k: v for k, v in row_a.items() if k != "wall_time_s"} == {k: v for k, v in row_b.items() if k != "wall_time_s"}
+        clocks = {"wall_time_s", "cpu_time_s"}
+        assert {k: v for k, v in row_a.items() if k not in clocks} == {k: v for k, v in row_b.items() if k not in clocks}
     assert_same_npz(a / "adaptation.npz", b / "adaptation.npz")
 
 
@@ -94,6 +95,9 @@ def test_a_run_killed_between_checkpoints_resumes_to_the_same_numbers(algo, tmp_
     assert resumed == run_dir
     assert_same_run(straight, resumed)
     assert (run_dir / "model.pt").is_file()
+    for clock in ("wall_time_s", "cpu_time_s"):  # the resumed clocks go on from the checkpoint's last row
+        values = [float(row[clock]) for row in read_progress(run_dir)]
+        assert values == sorted(values) and values[-1] > 0, (clock, values)
 
 
 @ALGOS

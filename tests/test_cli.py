@@ -66,7 +66,7 @@ def test_eval_every_does_not_change_training(algo, tmp_path):
     rows_often, rows_rarely = read_progress(often), read_progress(rarely)
     assert len(rows_often) == len(rows_rarely) == 3
     assert all(row["eval_return_ep1"] for row in rows_often) and not rows_rarely[0]["eval_return_ep1"]
-    training = [c for c in rows_often[0] if not c.startswith("eval_") and c != "wall_time_s"]
+    training = [c for c in rows_often[0] if not c.startswith("eval_") and c not in ("wall_time_s", "cpu_time_s")]
     assert {"q_loss", "actor_loss", "inference_window_max"} <= set(training)
     for row_often, row_rarely in zip(rows_often, rows_rarely):
         assert {c: row_often[c] for c in training} == {c: row_rarely[c] for c in training}

@@ -66,7 +66,7 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
 
     rows = read_progress(run_dir)
     assert len(rows) == 2
-    for column in ["iteration", "env_steps", "updates", "wall_time_s", "q_loss", "actor_loss", "kl"]:
+    for column in ["iteration", "env_steps", "updates", "wall_time_s", "cpu_time_s", "q_loss", "actor_loss", "kl"]:
         assert all(math.isfinite(float(row[column])) for row in rows), column
     for e in range(1, 6):
         assert all(math.isfinite(float(row[f"eval_return_ep{e}"])) for row in rows)
@@ -118,7 +118,8 @@ def test_same_seed_gives_identical_progress(tiny_runs, tmp_path):
     first, second = read_progress(tiny_runs["point"]), read_progress(again)
     assert len(first) == len(second) == 2  # zip over no rows would pass vacuously
     for row_a, row_b in zip(first, second):
-        row_a.pop("wall_time_s"), row_b.pop("wall_time_s")
+        for clock in ("wall_time_s", "cpu_time_s"):
+            row_a.pop(clock), row_b.pop(clock)
         assert row_a == row_b
 
 
