@@ -6,7 +6,7 @@ The memory strategy acts only inside `MultiTaskBuffer` (buffers.py): with `--mem
 context comes from a task's latest collection round, with `--memory long` from its whole history; the
 RL batch holds all of a task's data in both, and only its latest round in `short-all`.
 Read top to bottom: hyperparameters, networks, losses, data collection, evaluation, the training loop
-(`main`), then the plumbing that pearl.py and varibad.py share.
+(`main`) and the checks of the settings; the plumbing below them is the same in varibad.py.
 """
 
 import argparse
@@ -98,31 +98,6 @@ def parse_args(argv=None):
     p.add_argument("--buffer-capacity", type=int_in(1, 10**7), default=100_000, help="transitions per task (FIFO)")
     add_evaluation_flags(p)
     return p, finish_parsing(p, argv)
-
-
-def check_args(p, args):
-    """Resolve the per-env defaults and reject settings that would fail later, before any run folder exists."""
-    if args.final_runs is None:
-        args.final_runs = 10
-    for key, value in ENV_DEFAULTS[args.env].items():
-        if getattr(args, key) is None:
-            setattr(args, key, value)
-    env = make_env(args.env)
-    num_train_tasks, horizon = len(env.train_tasks), env.max_episode_steps
-    if args.prior_episodes + args.posterior_episodes == 0:
-        p.error("the context needs data: --prior-episodes + --posterior-episodes must be >= 1")
-    if max(args.meta_batch, args.tasks_per_iter) > num_train_tasks:
-        p.error(f"--meta-batch {args.meta_batch} and --tasks-per-iter {args.tasks_per_iter} must be <= "
-                f"the {num_train_tasks} train tasks of {args.env}")
-    one_round = max(args.initial_episodes, args.prior_episodes + args.posterior_episodes + args.rl_episodes) * horizon
-    if args.buffer_capacity < one_round:
-        p.error(f"--buffer-capacity {args.buffer_capacity} is below one collection round of a task "
-                f"({one_round} transitions): the round would evict its own data")
-    if not 0 < args.gamma <= 1 or not 0 < args.tau <= 1 or not 0 <= args.kl_lambda < math.inf:
-        p.error("need 0 < gamma <= 1, 0 < tau <= 1 and kl-lambda >= 0")
-    if args.oracle and args.latent_dim < env.train_tasks.shape[1]:
-        p.error(f"--oracle puts the {env.train_tasks.shape[1]} task parameters of {args.env} in z: "
-                f"--latent-dim must be >= {env.train_tasks.shape[1]}")
 
 
 # ----------------------------------------------------------------------------- networks
@@ -228,6 +203,17 @@ def stack_contexts(contexts, device):
 
 
 # ----------------------------------------------------------------------------- losses
+def make_optimizers(agent, args):
+    """Adam for each loss. The encoder learns through the critic's loss (PEARL eq. 2), so one optimizer
+    trains both."""
+    return {
+        "critic_and_encoder": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters()),
+                                               lr=args.lr if args.critic_lr is None else args.critic_lr),
+        "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
+        "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
+    }
+
+
 def sac_update(agent, optimizers, buffer, args, rng, target_entropy, train_tasks=None):
     """One gradient step on a meta-batch of train tasks; returns the losses as floats. `train_tasks`, the
     task parameters, is only read with --oracle."""
@@ -396,14 +382,9 @@ def evaluate(agent, args, purpose, runs):
 
 # ----------------------------------------------------------------------------- training loop
 def main(argv=None):
-    parser, args = parse_args(argv)
-    torch.set_num_threads(args.threads)
-    checkpoint = None
-    if args.resume or args.eval_only:  # the recorded config replaces the command line's
-        args, checkpoint = recorded_run(parser, args)
+    parser, args, checkpoint = read_arguments(argv)  # --resume and --eval-only: the recorded ones
     if args.eval_only:
         return eval_only(parser, args, checkpoint, argv)
-    print("config:", " ".join(f"{key}={value}" for key, value in vars(args).items()), flush=True)
     torch.manual_seed(args.seed)  # the training RNGs; evaluation has its own (see evaluate)
     rng = np.random.default_rng(args.seed)
 
@@ -412,18 +393,12 @@ def main(argv=None):
     train_tasks = envs[0].train_tasks
     obs_dim, act_dim = envs[0].observation_space.shape[0], envs[0].action_space.shape[0]
     agent = Agent(obs_dim, act_dim, args).to(args.device)
-    optimizers = {
-        "critic_and_encoder": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters()),
-                                               lr=args.lr if args.critic_lr is None else args.critic_lr),
-        "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
-        "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
-    }
+    optimizers = make_optimizers(agent, args)
     buffer = MultiTaskBuffer(len(train_tasks), memory=args.memory, capacity=args.buffer_capacity)
     target_entropy = -float(act_dim)
     initial_phases = [PRIOR_CONTEXT] * args.initial_episodes
     phases = [PRIOR_CONTEXT] * args.prior_episodes + [POSTERIOR_CONTEXT] * args.posterior_episodes
     phases += [RL_ONLY] * args.rl_episodes
-    eval_metrics = {"return": "returns", **{key: key for key in envs[0].episode_metric_keys}}  # column: result key
 
     trained = (agent, optimizers, buffer, rng, envs)  # what a checkpoint holds, with the counters in `loop`
     loop = dict(iteration=0, checkpoint=0, env_steps=0, updates=0, rows=[])
@@ -431,12 +406,10 @@ def main(argv=None):
         run_dir = start_run(parser, args, argv, checkpoint, loop, trained)
         elapsed = run_clock(loop)
         for iteration in range(loop["iteration"], args.iterations):
-            # Data collection (oyster): at iteration 0 every train task gets prior episodes, so that every
-            # task has context; then each iteration a few tasks get prior, posterior and RL-only episodes.
+            # oyster: first prior episodes of every train task (context for all), then a few tasks per iteration
             if iteration == 0:
-                for first in range(0, len(train_tasks), len(envs)):
-                    tasks = list(range(first, min(first + len(envs), len(train_tasks))))
-                    loop["env_steps"] += collect(agent, envs, tasks, buffer, initial_phases, args, rng)
+                loop["env_steps"] += sum(collect(agent, envs, tasks, buffer, initial_phases, args, rng)
+                                         for tasks in every_task_in_turn(len(train_tasks), len(envs)))
             tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
             loop["env_steps"] += collect(agent, envs, tasks, buffer, phases, args, rng)
 
@@ -444,17 +417,35 @@ def main(argv=None):
                                   for _ in range(args.rl_updates_per_iter)])
             loop["updates"] += args.rl_updates_per_iter
             row = dict(iteration=iteration, env_steps=loop["env_steps"], updates=loop["updates"],
-                       **elapsed(), **losses,
-                       inference_window_max=max(map(buffer.num_inference_transitions, range(len(train_tasks)))))
-            stop_if_diverged(run_dir, loop, row, agent, losses, args)
-            if (iteration + 1) % args.eval_every == 0 or iteration == args.iterations - 1:
-                result = evaluate(agent, args, "eval", args.eval_runs)
-                row.update({f"eval_{name}_ep{e + 1}": float(result[key][..., e].mean())
-                            for name, key in eval_metrics.items() for e in range(args.eval_episodes)})
-            log_iteration(run_dir, loop, row, args)
-            if (iteration + 1) % args.checkpoint_every == 0 or iteration == args.iterations - 1:
-                save_checkpoint(run_dir, args, loop, trained)
+                       **elapsed(), **losses)
+            end_iteration(run_dir, loop, row, losses, trained, args)  # evaluation, progress.csv, checkpoint
         return finish_run(run_dir, args, agent)
+
+
+# ----------------------------------------------------------------------------- settings checks
+def check_args(p, args):
+    """Resolve the per-env defaults and reject settings that would fail later, before any run folder exists."""
+    if args.final_runs is None:
+        args.final_runs = 10
+    for key, value in ENV_DEFAULTS[args.env].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    env = make_env(args.env)
+    num_train_tasks, horizon = len(env.train_tasks), env.max_episode_steps
+    if args.prior_episodes + args.posterior_episodes == 0:
+        p.error("the context needs data: --prior-episodes + --posterior-episodes must be >= 1")
+    if max(args.meta_batch, args.tasks_per_iter) > num_train_tasks:
+        p.error(f"--meta-batch {args.meta_batch} and --tasks-per-iter {args.tasks_per_iter} must be <= "
+                f"the {num_train_tasks} train tasks of {args.env}")
+    one_round = max(args.initial_episodes, args.prior_episodes + args.posterior_episodes + args.rl_episodes) * horizon
+    if args.buffer_capacity < one_round:
+        p.error(f"--buffer-capacity {args.buffer_capacity} is below one collection round of a task "
+                f"({one_round} transitions): the round would evict its own data")
+    if not 0 < args.gamma <= 1 or not 0 < args.tau <= 1 or not 0 <= args.kl_lambda < math.inf:
+        p.error("need 0 < gamma <= 1, 0 < tau <= 1 and kl-lambda >= 0")
+    if args.oracle and args.latent_dim < env.train_tasks.shape[1]:
+        p.error(f"--oracle puts the {env.train_tasks.shape[1]} task parameters of {args.env} in z: "
+                f"--latent-dim must be >= {env.train_tasks.shape[1]}")
 
 
 # ============================================================================= plumbing
@@ -799,6 +790,40 @@ def stop_if_diverged(run_dir, loop, row, agent, losses, args):
     if bad:
         log_iteration(run_dir, loop, row, args)
         sys.exit(f"error: non-finite {bad[0]} at iteration {row['iteration']}; stopping (run folder {run_dir} kept)")
+
+
+def every_task_in_turn(num_tasks, num_envs):
+    """Iteration 0 collects for every train task, num_envs tasks at a time: [0, 1, ..], [num_envs, ..], ..."""
+    return [list(range(first, min(first + num_envs, num_tasks))) for first in range(0, num_tasks, num_envs)]
+
+
+def read_arguments(argv):
+    """parse_args, the torch threads, and for --resume / --eval-only the recorded config and checkpoint."""
+    parser, args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    checkpoint = None
+    if args.resume or args.eval_only:  # the recorded config replaces the command line's
+        args, checkpoint = recorded_run(parser, args)
+    if not args.eval_only:
+        print("config:", " ".join(f"{key}={value}" for key, value in vars(args).items()), flush=True)
+    return parser, args, checkpoint
+
+
+def end_iteration(run_dir, loop, row, losses, trained, args):
+    """After an iteration's updates: the size of the largest inference window, a stop if a loss or weight
+    diverged, the periodic evaluation when due, the progress row, and a checkpoint when due."""
+    agent, _, buffer, _, envs = trained
+    row["inference_window_max"] = max(map(buffer.num_inference_transitions, range(len(buffer.tasks))))
+    stop_if_diverged(run_dir, loop, row, agent, losses, args)
+    last = row["iteration"] == args.iterations - 1
+    if (row["iteration"] + 1) % args.eval_every == 0 or last:
+        result = evaluate(agent, args, "eval", args.eval_runs)
+        columns = {"return": "returns", **{key: key for key in envs[0].episode_metric_keys}}  # column: result key
+        row.update({f"eval_{name}_ep{e + 1}": float(result[key][..., e].mean())
+                    for name, key in columns.items() for e in range(args.eval_episodes)})
+    log_iteration(run_dir, loop, row, args)
+    if (row["iteration"] + 1) % args.checkpoint_every == 0 or last:
+        save_checkpoint(run_dir, args, loop, trained)
 
 
 def run_clock(loop):
