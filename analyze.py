@@ -48,7 +48,7 @@ from scipy import stats  # installed with scikit-learn: the t tests and their co
 from sklearn.manifold import TSNE
 from threadpoolctl import threadpool_limits  # a scikit-learn dependency
 
-from buffers import MEMORY_MODES  # numpy only: the memory modes, in the order of their line styles
+from buffers import MEMORY_MODES, memory_rounds  # numpy only: the memory modes and their number of rounds
 
 try:
     from envs import ENV_NAMES, GOAL_RADIUS  # the env names; the success disc around the goal (point, ant)
@@ -118,10 +118,23 @@ def style(key, memories, colour=None):
     order, then any other memory the runs name, so a new mode gets its own style without an edit here."""
     if is_oracle(key):  # one look for the ceiling, whatever its memory
         return dict(color="black", linestyle=(0, (1, 1)), marker="*")
-    order = list(MEMORY_MODES) + sorted(set(memories) - set(MEMORY_MODES))
+    order = list(MEMORY_MODES) + sorted(set(memories) - set(MEMORY_MODES), key=dial_position)
     i = order.index(key[2])
     return dict(color=colour or ALGO_COLOURS.get(key[1], "tab:gray"), linestyle=LINE_STYLES[i % len(LINE_STYLES)],
                 marker=MARKERS[i % len(MARKERS)])
+
+
+def dial_position(memory):
+    """Where a memory sits on the dial of rounds kept: K for last-K (short: 1), long after every K."""
+    try:
+        kept = memory_rounds(memory)
+    except ValueError:  # a mode an assignment added to buffers.py under another name
+        return (2, 0, memory)
+    return (1, 0, memory) if kept is None else (0, kept, memory)
+
+
+def is_dial(memory):
+    return memory.startswith("last-")
 
 
 def paper_cells(groups):
@@ -142,7 +155,8 @@ def arms(groups):
             found.append((env, algo, setting, members, base))
         else:
             base = [k for k in members if k[2] in PAPER_MEMORIES]
-            found += [(env, algo, f"memory={k[2]}", [k], base) for k in members if k[2] not in PAPER_MEMORIES]
+            found += [(env, algo, f"memory={k[2]}", [k], base) for k in members
+                      if k[2] not in PAPER_MEMORIES and not is_dial(k[2])]  # last-K: plot_memory_dial
     return found
 
 
@@ -426,6 +440,44 @@ def plot_arm(groups, env, algo, name, members, base, out):
     fig.suptitle(f"{env} / {algo}: the arm {name} (green) against the defaults\n"
                  "top: final adaptation test per episode; bottom: periodic evaluation during training", fontsize=10)
     save(fig, out / f"arm_{env}_{algo}{setting_slug(name)}.png")
+
+
+def plot_memory_dial(groups, out):
+    """Adaptation against K, the rounds of a task's history the inference network samples (short = 1,
+    last-K = K, long = all), one figure per env with last-K runs at the defaults: the main metric over the
+    5 test episodes and in episode 2, mean and 95% t interval over seeds, one line per algorithm."""
+    for env in sorted({key[0] for key in groups if is_dial(key[2]) and not key[3]}):
+        cells = {key: runs for key, runs in groups.items() if key[0] == env and not key[3] and key[2] != "short-all"
+                 and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)}
+        finite = [memory_rounds(key[2]) for key in cells if memory_rounds(key[2])]
+        all_at = 2 * max(finite)  # long ("all") to the right of the largest K
+        metric = "returns" if env == "cheetah" else "success"
+        fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), squeeze=False, layout="constrained")
+        for ax, episodes, title in [(axes[0, 0], ALL_EPISODES, "episodes 1-5"), (axes[0, 1], (2,), "episode 2")]:
+            for algo in sorted({key[1] for key in cells}):
+                points = sorted(((memory_rounds(key[2]) or all_at, key, runs) for key, runs in cells.items()
+                                 if key[1] == algo), key=lambda point: point[0])
+                xs, means, lows, highs = [], [], [], []
+                for x, key, runs in points:
+                    values = list(seed_values(runs, env, metric, episodes).values())
+                    low = high = mean = float(np.mean(values))
+                    if len(values) > 1 and np.std(values) > 0:  # scipy's t interval of the mean
+                        interval = stats.ttest_1samp(values, 0.0).confidence_interval(CONFIDENCE)
+                        low, high = float(interval.low), float(interval.high)
+                    xs.append(x), means.append(mean), lows.append(low), highs.append(high)
+                ax.plot(xs, means, marker="o", color=ALGO_COLOURS.get(algo, "tab:gray"), label=algo)
+                ax.fill_between(xs, lows, highs, color=ALGO_COLOURS.get(algo, "tab:gray"), alpha=0.15, linewidth=0)
+            ticks = sorted(set(finite)) + [all_at]
+            ax.set_xscale("log", base=2)
+            ax.set_xticks(ticks, [str(k) for k in ticks[:-1]] + ["all"])
+            ax.minorticks_off()
+            ax.set_xlabel("K: latest collection rounds in the inference window")
+            ax.set_ylabel(f"{METRIC_NAMES[metric]} ({title})")
+            ax.grid(alpha=0.3)
+        axes[0, 0].legend(fontsize=8)
+        fig.suptitle(f"{env}: adaptation against the memory length (mean and {CONFIDENCE:.0%} interval over seeds)",
+                     fontsize=10)
+        save(fig, out / f"dial_{env}.png")
 
 
 def task_parameter(tasks, env):
@@ -993,7 +1045,7 @@ def main(argv=None):
         if len(set(seeds_)) < len(seeds_):
             log(f"  note: {key[0]} / {group_label(key)} has a seed more than once; each run counts")
 
-    for pattern in ("behaviour_*.png", "tsne_*.png", "paths_*.png", "arm_*.png"):
+    for pattern in ("behaviour_*.png", "tsne_*.png", "paths_*.png", "arm_*.png", "dial_*.png"):
         for stale in args.out.glob(pattern):
             stale.unlink()  # this run's groups decide which of these exist; the other outputs are overwritten
     cells = paper_cells(groups)
@@ -1001,6 +1053,7 @@ def main(argv=None):
     plot_adaptation(cells or groups, args.out / "adaptation.png")
     for env, algo, name, members, base in arms(groups):
         plot_arm(groups, env, algo, name, members, base, args.out)
+    plot_memory_dial(groups, args.out)
     plot_tsne(cells or groups, args.out)
     plot_behaviour(groups, args.out)
     plot_goal_paths(cells or groups, args.out)

@@ -15,7 +15,22 @@ w_i / w_j times as likely as one of trajectory j (e.g. newer rounds more likely)
 
 import numpy as np
 
-MEMORY_MODES = ("long", "short", "short-all")  # pearl.py and varibad.py take their --memory choices here
+MEMORY_MODES = ("long", "short", "short-all")  # the study's modes; also "last-K" for any K >= 1 (memory_rounds)
+
+
+def memory_rounds(memory):
+    """How many of a task's latest collection rounds the inference network samples: every round (None) for
+    long, 1 for short and short-all, K for last-K (the dial between them: short is last-1). Anything else
+    is not a memory mode: ValueError."""
+    if memory == "long":
+        return None
+    if memory in ("short", "short-all"):
+        return 1
+    k = memory[len("last-"):] if isinstance(memory, str) and memory.startswith("last-") else ""
+    if not (k.isdigit() and k == str(int(k)) and int(k) >= 1):  # last-3, not last-0, last-03 or last-x
+        raise ValueError(f"unknown memory mode {memory!r}; expected one of {', '.join(MEMORY_MODES)} "
+                         "or last-K (K >= 1)")
+    return int(k)
 
 
 def inference_window(memory, rounds, for_inference, current_round):
@@ -25,11 +40,13 @@ def inference_window(memory, rounds, for_inference, current_round):
     Long memory: every trajectory ever stored for inference, so the encoder sees the task's whole
     history, collected by many past policies. Short memory (and short-all): only trajectories from the
     latest collection round (PEARL clears a task's context buffer right before collecting for it), so
-    the encoder sees data of the current policy only. `rounds` holds each trajectory's collection round.
+    the encoder sees data of the current policy only; last-K: the latest K rounds. `rounds` holds each
+    trajectory's collection round.
     """
-    if memory == "long":
+    kept = memory_rounds(memory)
+    if kept is None:
         return for_inference
-    return for_inference & (rounds == current_round)
+    return for_inference & (rounds > current_round - kept)
 
 
 def rl_window(memory, rounds, current_round):
@@ -202,8 +219,7 @@ class MultiTaskBuffer:
     """Per-task replay storage; `capacity` is in transitions per task, FIFO."""
 
     def __init__(self, num_tasks, memory="long", capacity=100_000):
-        if memory not in MEMORY_MODES:
-            raise ValueError(f"unknown memory mode {memory!r}; expected one of {MEMORY_MODES}")
+        memory_rounds(memory)  # a ValueError for anything but a memory mode
         if int(num_tasks) < 1 or int(capacity) < 1:
             raise ValueError(f"num_tasks and capacity must be positive, got {num_tasks} and {capacity}")
         self.memory = memory
@@ -276,13 +292,17 @@ class MultiTaskBuffer:
     def state_dict(self):
         """The whole buffer as a flat dict of numpy arrays; load_state_dict(state_dict()) restores it exactly,
         so a resumed run draws the same batches as one left alone."""
-        state = {"layout": np.array([len(self.tasks), self.tasks[0].capacity, MEMORY_MODES.index(self.memory)])}
+        state = {"layout": np.array([len(self.tasks), self.tasks[0].capacity, self.memory_code()])}
         for task, storage in enumerate(self.tasks):
             state.update(storage.state_dict(f"task{task}/"))
         return state
 
+    def memory_code(self):
+        """The memory as one integer of a checkpoint's layout: its index in MEMORY_MODES, -K for last-K."""
+        return MEMORY_MODES.index(self.memory) if self.memory in MEMORY_MODES else -memory_rounds(self.memory)
+
     def load_state_dict(self, state):
-        layout = [len(self.tasks), self.tasks[0].capacity, MEMORY_MODES.index(self.memory)]
+        layout = [len(self.tasks), self.tasks[0].capacity, self.memory_code()]
         if [int(x) for x in state["layout"]] != layout:
             raise ValueError(f"buffer state of (tasks, capacity, memory index) {state['layout'].tolist()} does not "
                              f"fit this buffer's {layout}")

@@ -32,7 +32,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from buffers import MEMORY_MODES, MultiTaskBuffer
+from buffers import MEMORY_MODES, MultiTaskBuffer, memory_rounds
 from envs import ENV_NAMES, derive_seed, make_env, make_test_envs
 
 ALGO = "pearl"
@@ -470,6 +470,15 @@ def int_in(low, high):
     return parse
 
 
+def memory_mode(text):
+    """An argparse type: a memory mode of buffers.py."""
+    try:
+        memory_rounds(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return text
+
+
 def positive_float(text):
     value = float(text)
     if not value > 0 or not math.isfinite(value):
@@ -497,7 +506,8 @@ def defaults_table():
 def add_run_flags(p, memory):
     """The flags every run takes: what to train, where it writes, and how it stops and resumes."""
     p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
-    p.add_argument("--memory", choices=MEMORY_MODES, default=memory, help="memory of the inference data")
+    p.add_argument("--memory", type=memory_mode, default=memory, help=f"memory of the inference data: "
+                   f"{', '.join(MEMORY_MODES)} or last-K, the latest K collection rounds of a task (short = last-1)")
     p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="run seed (tune on >= 100; study seeds 0-4)")
     p.add_argument("--iterations", type=int_in(1, 10**7), help="training iterations (per-env default)")
     p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu", help="torch device")

@@ -553,3 +553,23 @@ def test_plan_takes_a_flag_an_older_run_lacks_as_its_default(tmp_path, capsys):
     assert analyze.main(argv) == 0 and capsys.readouterr().out == ""
     assert analyze.main(argv + ["--", "--oracle"]) == 0
     assert capsys.readouterr().out.strip().endswith("--seed 0 --threads 1 --out " + str(results) + " --oracle")
+
+
+@pytest.mark.filterwarnings("ignore:Precision loss")  # planted runs: nearly equal values within a seed
+def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, monkeypatch):
+    """K is a number: last-K groups go to dial_<env>.png (short = 1, long = all), not to arm figures, and
+    their line styles follow K."""
+    for seed in (0, 1):
+        for memory, success in [("short", 0.3), ("last-2", 0.4), ("last-8", 0.5), ("long", 0.6)]:
+            make_run(tmp_path / "runs", "point", "pearl", memory, seed, success + 0.02 * seed, [1] * 5)
+    drawn = {}
+    real_save = analyze.save
+    monkeypatch.setattr(analyze, "save", lambda fig, path: drawn.setdefault(path.name, fig) and real_save(fig, path))
+    assert analyze.main([str(tmp_path / "runs"), "--out", str(tmp_path / "figures")]) == 0
+    assert "dial_point.png" in drawn and not any(name.startswith("arm_") for name in drawn)
+    line = drawn["dial_point.png"].axes[0].lines[0]
+    assert list(line.get_xdata()) == [1, 2, 8, 16]  # long at twice the largest K
+    np.testing.assert_allclose(line.get_ydata(), [0.31, 0.41, 0.51, 0.61])
+    memories = ["long", "short", "last-8", "last-2"]
+    styles = [analyze.style(("point", "pearl", m, ""), memories)["linestyle"] for m in ("last-2", "last-8")]
+    assert styles[0] != styles[1]

@@ -448,6 +448,50 @@ def test_a_01_window_draws_exactly_the_uniform_sample():
     np.testing.assert_array_equal(buf.sample_context(0, 50, rng(3))["serial"], draws)
 
 
+def filled(memory, rounds=5, T=10):
+    """A one-task buffer of `memory` holding `rounds` collection rounds of one inference trajectory each."""
+    buf = MultiTaskBuffer(1, memory=memory)
+    feed = Feeder(buf)
+    for round_id in range(rounds):
+        buf.start_collection(0)
+        feed.add(0, T=T, round_id=round_id)
+    return buf
+
+
+@pytest.mark.parametrize("k, kept", [(1, {4}), (2, {3, 4}), (4, {1, 2, 3, 4}), (9, {0, 1, 2, 3, 4})])
+def test_last_k_samples_the_latest_k_rounds(k, kept):
+    buf = filled(f"last-{k}")
+    assert set(buf.sample_context(0, 2000, rng())["round"]) == kept
+    assert buf.num_inference_transitions(0) == 10 * len(kept)
+    assert set(buf.sample_transitions(0, 2000, rng())["round"]) == set(range(5))  # the RL batch: everything
+
+
+def test_the_dial_ends_are_short_and_long():
+    """last-1 draws exactly what short draws; last-K with K at least the rounds so far draws what long does."""
+    same = [("short", "last-1"), ("long", "last-5"), ("long", "last-1000")]
+    for a, b in same:
+        np.testing.assert_array_equal(filled(a).sample_context(0, 300, rng(7))["serial"],
+                                      filled(b).sample_context(0, 300, rng(7))["serial"])
+        np.testing.assert_array_equal(filled(a).sample_trajectories(0, 30, rng(7))["serial"],
+                                      filled(b).sample_trajectories(0, 30, rng(7))["serial"])
+
+
+@pytest.mark.parametrize("name", ["last-0", "last-03", "last-x", "last-", "last--2", "last3", "Long"])
+def test_a_name_that_is_no_memory_mode_is_refused(name):
+    with pytest.raises(ValueError, match="expected one of long, short, short-all or last-K"):
+        MultiTaskBuffer(1, memory=name)
+
+
+def test_a_last_k_buffer_restores_from_its_state_and_refuses_another_k():
+    buf = filled("last-3")
+    restored = MultiTaskBuffer(1, memory="last-3")
+    restored.load_state_dict(buf.state_dict())
+    np.testing.assert_array_equal(restored.sample_context(0, 50, rng(1))["serial"],
+                                  buf.sample_context(0, 50, rng(1))["serial"])
+    with pytest.raises(ValueError, match="does not fit"):
+        MultiTaskBuffer(1, memory="last-2").load_state_dict(buf.state_dict())
+
+
 def newer_rounds_more_likely(memory, rounds, for_inference, current_round):
     """An assignment's window: every round of inference data, a round k rounds old weighted 0.5**k."""
     return for_inference * 0.5 ** (current_round - rounds)
