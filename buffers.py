@@ -292,20 +292,22 @@ class MultiTaskBuffer:
     def state_dict(self):
         """The whole buffer as a flat dict of numpy arrays; load_state_dict(state_dict()) restores it exactly,
         so a resumed run draws the same batches as one left alone."""
-        state = {"layout": np.array([len(self.tasks), self.tasks[0].capacity, self.memory_code()])}
+        state = {"layout": np.array([len(self.tasks), self.tasks[0].capacity, self.memory_index()]),
+                 "memory": np.frombuffer(self.memory.encode(), np.uint8).copy()}
         for task, storage in enumerate(self.tasks):
             state.update(storage.state_dict(f"task{task}/"))
         return state
 
-    def memory_code(self):
-        """The memory as one integer of a checkpoint's layout: its index in MEMORY_MODES, -K for last-K."""
-        return MEMORY_MODES.index(self.memory) if self.memory in MEMORY_MODES else -memory_rounds(self.memory)
+    def memory_index(self):
+        """The memory's index in MEMORY_MODES (-1 for last-K and any added mode: the "memory" entry names it)."""
+        return MEMORY_MODES.index(self.memory) if self.memory in MEMORY_MODES else -1
 
     def load_state_dict(self, state):
-        layout = [len(self.tasks), self.tasks[0].capacity, self.memory_code()]
-        if [int(x) for x in state["layout"]] != layout:
-            raise ValueError(f"buffer state of (tasks, capacity, memory index) {state['layout'].tolist()} does not "
-                             f"fit this buffer's {layout}")
+        layout = [len(self.tasks), self.tasks[0].capacity, self.memory_index()]
+        saved = bytes(state["memory"]).decode() if "memory" in state else None  # older checkpoints: the index only
+        if [int(x) for x in state["layout"]] != layout or saved not in (None, self.memory):
+            raise ValueError(f"buffer state of (tasks, capacity, memory index) {state['layout'].tolist()} and memory "
+                             f"{saved!r} does not fit this buffer's {layout} and {self.memory!r}")
         for task, storage in enumerate(self.tasks):
             storage.load_state_dict(state, f"task{task}/")
 

@@ -518,6 +518,25 @@ def test_a_weighted_window_samples_newer_rounds_more_often(monkeypatch):
     np.testing.assert_allclose(np.bincount(trajectories, minlength=3) / 7_000, [1 / 7, 2 / 7, 4 / 7], atol=0.02)
 
 
+def test_an_added_mode_runs_and_checkpoints(monkeypatch):
+    """The README's recency assignment, applied as it says: memory_rounds accepts the name, inference_window
+    returns its weights; the buffer samples, and its state (a checkpoint's) restores under the same name."""
+    import buffers
+    known = buffers.memory_rounds
+    monkeypatch.setattr(buffers, "memory_rounds", lambda memory: None if memory == "recent" else known(memory))
+    window = buffers.inference_window
+    monkeypatch.setattr(buffers, "inference_window", lambda memory, rounds, for_inference, current: (
+        newer_rounds_more_likely(memory, rounds, for_inference, current) if memory == "recent"
+        else window(memory, rounds, for_inference, current)))
+    buf = filled("recent")
+    restored = MultiTaskBuffer(1, memory="recent")
+    restored.load_state_dict(buf.state_dict())
+    np.testing.assert_array_equal(restored.sample_context(0, 40, rng(2))["serial"],
+                                  buf.sample_context(0, 40, rng(2))["serial"])
+    with pytest.raises(ValueError, match="does not fit"):
+        MultiTaskBuffer(1, memory="long").load_state_dict(buf.state_dict())
+
+
 def test_a_window_with_a_negative_weight_is_refused(monkeypatch):
     import buffers
     monkeypatch.setattr(buffers, "inference_window", lambda memory, rounds, for_inference, current: rounds - 5.0)
