@@ -208,7 +208,7 @@ def make_optimizers(agent, args):
     trains both."""
     return {
         "critic_and_encoder": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters()),
-                                               lr=args.lr if args.critic_lr is None else args.critic_lr),
+                                               lr=args.critic_lr),
         "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
         "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
     }
@@ -430,6 +430,8 @@ def check_args(p, args):
     for key, value in ENV_DEFAULTS[args.env].items():
         if getattr(args, key) is None:
             setattr(args, key, value)
+    if args.critic_lr is None:  # recorded as the value used, so runs from before the flag match
+        args.critic_lr = args.lr
     env = make_env(args.env)
     num_train_tasks, horizon = len(env.train_tasks), env.max_episode_steps
     if args.prior_episodes + args.posterior_episodes == 0:

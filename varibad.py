@@ -231,7 +231,7 @@ def elbo_loss(agent, rollouts, elbo_terms, kl_weight, rng):
 def make_optimizers(agent, args):
     """Adam for each loss; the VAE (encoder and decoder) has its own, and SAC never trains the encoder."""
     return {
-        "critic": torch.optim.Adam(agent.critic.parameters(), lr=args.lr if args.critic_lr is None else args.critic_lr),
+        "critic": torch.optim.Adam(agent.critic.parameters(), lr=args.critic_lr),
         "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
         "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
         "vae": torch.optim.Adam(list(agent.encoder.parameters()) + list(agent.decoder.parameters()), lr=args.vae_lr),
@@ -433,6 +433,8 @@ def check_args(p, args):
     for key, value in ENV_DEFAULTS[args.env].items():
         if getattr(args, key) is None:
             setattr(args, key, value)
+    if args.critic_lr is None:  # recorded as the value used, so runs from before the flag match
+        args.critic_lr = args.lr
     env = make_env(args.env)
     num_train_tasks, horizon = len(env.train_tasks), env.max_episode_steps
     if max(args.meta_batch, args.tasks_per_iter) > num_train_tasks:

@@ -573,3 +573,13 @@ def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, mo
     memories = ["long", "short", "last-8", "last-2"]
     styles = [analyze.style(("point", "pearl", m, ""), memories)["linestyle"] for m in ("last-2", "last-8")]
     assert styles[0] != styles[1]
+
+
+def test_a_new_flag_recorded_at_its_resolved_default_pools_with_runs_from_before_it(tmp_path):
+    """--critic-lr resolves to --lr: a run recording 3e-4 is the same experiment as one from before the flag."""
+    make_run(tmp_path, "point", "pearl", "short", 0, 0.4, [1] * 5)  # no critic_lr key
+    make_run(tmp_path, "point", "pearl", "short", 1, 0.4, [1] * 5, critic_lr=3e-4)
+    make_run(tmp_path, "point", "pearl", "short", 2, 0.4, [1] * 5, critic_lr=1e-3)
+    groups = analyze.group_runs(analyze.load_runs(tmp_path)[0])
+    assert {key: [run["seed"] for run in runs] for key, runs in groups.items()} == {
+        ("point", "pearl", "short", ""): [0, 1], ("point", "pearl", "short", "critic_lr=0.001"): [2]}
