@@ -253,6 +253,10 @@ def load_run(folder):
         return "progress.csv lacks a numeric env_steps / wall_time_s in its last row"
     if not all(np.isfinite(value) and value >= 0 for value in cost.values()):
         return f"progress.csv's last row has env_steps {cost['env_steps']} and wall_time_s {cost['wall_time_s']}"
+    try:  # runs from before progress.csv logged the CPU time lack it
+        cost["cpu_time_s"] = float(rows[-1]["cpu_time_s"])
+    except (KeyError, TypeError, ValueError):
+        cost["cpu_time_s"] = float("nan")
     return dict(folder=folder, env=str(env), algo=str(algo), memory=str(memory), seed=seed, config=config,
                 curve=read_eval_rows(rows), adaptation=adaptation, **cost)
 
@@ -670,8 +674,8 @@ def per_run_table(env, members, episodes):
     header = ["algo", "memory", "setting", "seed", "test runs"] + [f"success ep {k + 1}" for k in range(episodes)]
     header += [f"{name} ep {k + 1}" for _, name in extra for k in range(episodes)]
     header += ["latent order"]
-    lines = [f"### {env}: every run", "", "| " + " | ".join(header + ["env steps", "wall s"]) + " |",
-             "|" + " --- |" * (len(header) + 2)]
+    lines = [f"### {env}: every run", "", "| " + " | ".join(header + ["env steps", "wall s", "CPU s"]) + " |",
+             "|" + " --- |" * (len(header) + 3)]
     for (_, algo, memory, setting), runs in members:
         for run in runs:
             success = run["adaptation"]["success"].mean(axis=(0, 1))
@@ -681,7 +685,9 @@ def per_run_table(env, members, episodes):
                 values = run["adaptation"][metric].mean(axis=(0, 1))
                 cells += [f"{values[k]:.3f}" if k < len(values) else "–" for k in range(episodes)]
             cells.append(f"{latent_order(run['adaptation']['latents'], run['adaptation']['tasks'], env):.3f}")
-            lines.append("| " + " | ".join(cells + [f"{run['env_steps']:,.0f}", f"{run['wall_time_s']:.0f}"]) + " |")
+            cpu = f"{run['cpu_time_s']:.0f}" if np.isfinite(run["cpu_time_s"]) else "–"  # not logged before
+            cells += [f"{run['env_steps']:,.0f}", f"{run['wall_time_s']:.0f}", cpu]
+            lines.append("| " + " | ".join(cells) + " |")
     total = sum(run["wall_time_s"] for _, runs in members for run in runs)
     count = sum(len(runs) for _, runs in members)
     return lines + ["", f"{count} runs, {total:,.0f} s of training wall time in all ({total / 3600:.2f} h; "

@@ -1,4 +1,5 @@
 """analyze.py on small synthetic run folders with planted numbers."""
+import csv
 import json
 import os
 import subprocess
@@ -168,10 +169,10 @@ def test_summary_lists_every_run_with_its_cost(output):
     rows = [line for line in point.splitlines() if line.startswith("| pearl") or line.startswith("| varibad")]
     # pearl long seed 1: 2 eval rows -> 4 progress rows, last row env_steps 4000 and wall_time_s 4.5
     assert rows[1].startswith("| pearl | long | default | 1 | 5 | 0.400 | 0.400 | 0.400 | 0.400 | 0.400 | ")
-    assert rows[1].endswith(" | 4,000 | 4 |")
-    assert rows[2].startswith("| varibad | short | default | 0 | 5 | 0.500 |") and rows[2].endswith("| 6,000 | 8 |")
+    assert rows[1].endswith(" | 4,000 | 4 | – |")  # the planted progress.csv logs no cpu_time_s
+    assert rows[2].startswith("| varibad | short | default | 0 | 5 | 0.500 |") and rows[2].endswith("| 6,000 | 8 | – |")
     # the planted latents encode the task: each run's latent order (the column before the cost) is high
-    assert all(float(row.strip("|").split("|")[-3]) > 0.6 for row in rows), rows
+    assert all(float(row.strip("|").split("|")[-4]) > 0.6 for row in rows), rows
     assert "3 runs, 20 s of training wall time in all" in point  # 7.5 + 4.5 + 7.5 = 19.5
     ant = text[text.index("### ant: every run"):]
     assert "| final distance ep 1 |" in ant
@@ -583,3 +584,18 @@ def test_a_new_flag_recorded_at_its_resolved_default_pools_with_runs_from_before
     groups = analyze.group_runs(analyze.load_runs(tmp_path)[0])
     assert {key: [run["seed"] for run in runs] for key, runs in groups.items()} == {
         ("point", "pearl", "short", ""): [0, 1], ("point", "pearl", "short", "critic_lr=0.001"): [2]}
+
+
+def test_the_per_run_table_shows_the_cpu_time_where_the_run_logged_it(tmp_path):
+    folder = make_run(tmp_path, "point", "pearl", "long", 0, 0.5, [1] * 5)
+    with open(folder / "progress.csv", newline="") as file:
+        rows = list(csv.DictReader(file))
+    for i, row in enumerate(rows):
+        row["cpu_time_s"] = f"{3.0 * (i + 1):.2f}"
+    with open(folder / "progress.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    analyze.write_summary(analyze.group_runs(analyze.load_runs(tmp_path)[0]), tmp_path / "summary.md")
+    line = [row for row in (tmp_path / "summary.md").read_text(encoding="utf-8").splitlines() if row.startswith("| pearl")]
+    assert line[-1].endswith(f" | {3.0 * len(rows):.0f} |")
