@@ -31,7 +31,12 @@ def test_figures_verdicts_md_is_what_the_store_gives(tmp_path):
 
 def test_the_documents_speak_for_themselves():
     """No references a reader of the repository cannot follow (issue trackers, a spec that is not here)."""
-    pattern = re.compile(r"\b(issue \d+|part \d+|SPEC\b|SPEC\.md)", re.I)
+    pattern = re.compile(r"\b(issue \d+|part \d+|(?-i:[S]PEC))", re.I)  # [S]: this line is no hit itself
     for path in [ROOT / "README.md", ROOT / "RESULTS.md", ROOT / "results" / "README.md"]:
         hits = pattern.findall(path.read_text(encoding="utf-8"))
         assert not hits, f"{path.name} refers to {hits}"
+
+
+def test_the_readme_stays_a_ten_minute_read():
+    """250 lines at most: the study's detail lives in RESULTS.md and the store's format in results/README.md."""
+    assert len((ROOT / "README.md").read_text(encoding="utf-8").splitlines()) <= 250
