@@ -446,24 +446,36 @@ def plot_arm(groups, env, algo, name, members, base, out):
     save(fig, out / f"arm_{env}_{algo}{setting_slug(name)}.png")
 
 
+def shift_values(runs):
+    """{seed: the mean representation shift (posterior sds) of the final test} for the runs that measured it."""
+    return {run["seed"]: float(run["adaptation"]["shift_distance"].mean()) for run in runs
+            if "shift_distance" in run["adaptation"]}
+
+
 def plot_memory_dial(groups, out):
-    """Adaptation against K, the rounds of a task's history the inference network samples (short = 1,
-    last-K = K, long = all), one figure per env with last-K runs at the defaults: the main metric over the
-    5 test episodes and in episode 2, mean and 95% t interval over seeds, one line per algorithm."""
+    """Adaptation and the representation shift against K, the rounds of a task's history the inference
+    network samples (short = 1, last-K = K, long = all), one figure per env with last-K runs at the
+    defaults: the main metric over the 5 test episodes and in episode 2, and the final test's mean shift
+    between training-style and test-time latents; mean and 95% t interval over seeds, a line per algorithm."""
     for env in sorted({key[0] for key in groups if is_dial(key[2]) and not key[3]}):
         cells = {key: runs for key, runs in groups.items() if key[0] == env and not key[3] and key[2] != "short-all"
                  and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)}
         finite = [memory_rounds(key[2]) for key in cells if memory_rounds(key[2])]
         all_at = 2 * max(finite)  # long ("all") to the right of the largest K
         metric = "returns" if env == "cheetah" else "success"
-        fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), squeeze=False, layout="constrained")
-        for ax, episodes, title in [(axes[0, 0], ALL_EPISODES, "episodes 1-5"), (axes[0, 1], (2,), "episode 2")]:
+        panels = [(lambda runs: seed_values(runs, env, metric, ALL_EPISODES), f"{METRIC_NAMES[metric]} (episodes 1-5)"),
+                  (lambda runs: seed_values(runs, env, metric, (2,)), f"{METRIC_NAMES[metric]} (episode 2)"),
+                  (shift_values, "representation shift (posterior sds)")]
+        fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.6), squeeze=False, layout="constrained")
+        for ax, (values_of, ylabel) in zip(axes[0], panels):
             for algo in sorted({key[1] for key in cells}):
                 points = sorted(((memory_rounds(key[2]) or all_at, key, runs) for key, runs in cells.items()
                                  if key[1] == algo), key=lambda point: point[0])
                 xs, means, lows, highs = [], [], [], []
                 for x, key, runs in points:
-                    values = list(seed_values(runs, env, metric, episodes).values())
+                    values = list(values_of(runs).values())
+                    if not values:  # runs from before the shift was measured
+                        continue
                     low = high = mean = float(np.mean(values))
                     if len(values) > 1 and np.std(values) > 0:  # scipy's t interval of the mean
                         interval = stats.ttest_1samp(values, 0.0).confidence_interval(CONFIDENCE)
@@ -476,11 +488,11 @@ def plot_memory_dial(groups, out):
             ax.set_xticks(ticks, [str(k) for k in ticks[:-1]] + ["all"])
             ax.minorticks_off()
             ax.set_xlabel("K: latest collection rounds in the inference window")
-            ax.set_ylabel(f"{METRIC_NAMES[metric]} ({title})")
+            ax.set_ylabel(ylabel)
             ax.grid(alpha=0.3)
         axes[0, 0].legend(fontsize=8)
-        fig.suptitle(f"{env}: adaptation against the memory length (mean and {CONFIDENCE:.0%} interval over seeds)",
-                     fontsize=10)
+        fig.suptitle(f"{env}: adaptation and representation shift against the memory length (mean and "
+                     f"{CONFIDENCE:.0%} interval over seeds)", fontsize=10)
         save(fig, out / f"dial_{env}.png")
 
 

@@ -11,7 +11,8 @@ Every env carries the same task set in every process (drawn from TASK_SEED), end
 (the ant: `info["distance"]` to the goal).
 The envs are returned bare (no gymnasium wrappers), so these attributes are reachable directly.
 The envs also own the evaluation protocol's env side: `derive_seed` gives every env
-its own random stream, `make_test_envs` builds the test-env set, and `env.episode_metrics` turns the
+its own random stream, `make_test_envs` builds the test-env set (`make_shift_envs` the train-task
+envs of the representation-shift measurement), and `env.episode_metrics` turns the
 per-step info of an episode into its metrics, so the algorithm files never branch on the env name.
 """
 
@@ -29,7 +30,9 @@ TASK_SEED = 1337  # one fixed draw of the task sets, shared by every run, algori
 GOAL_RADIUS = 0.2  # success disc around the goal (point robot and ant)
 VELOCITY_BAND = 0.5  # cheetah's sparse bonus: |v - v*| <= 0.5
 SEED_PURPOSES = ("train", "eval", "test")  # training envs, periodic evaluation, final adaptation test
-SEED_STREAMS = ("env", "agent")  # an env's resets, or the agent's own noise (PEARL's z at evaluation)
+SEED_STREAMS = ("env", "agent", "shift-env", "shift-agent")  # an env's resets, the agent's own noise (PEARL's
+# z at evaluation), and the same two for the representation-shift measurement on train tasks
+SHIFT_TASKS = tuple(range(0, 80, 4))  # the 20 train tasks whose representation shift is measured (every 4th)
 
 
 def derive_seed(run_seed, purpose, task=0, run=0, stream="env"):
@@ -243,6 +246,18 @@ def make_test_envs(name, seed, purpose, runs):
             env.set_task(env.test_tasks[task])
             test_envs.append(env)
     return test_envs
+
+
+def make_shift_envs(name, seed, purpose):
+    """One env per train task in SHIFT_TASKS (in that order), seeded by derive_seed(seed, purpose, task,
+    stream="shift-env"): the representation-shift measurement runs adaptation episodes on train tasks,
+    the only tasks with data in the buffer."""
+    shift_envs = []
+    for task in SHIFT_TASKS:
+        env = make_env(name, seed=derive_seed(seed, purpose, task, stream="shift-env"))
+        env.set_task(env.train_tasks[task])
+        shift_envs.append(env)
+    return shift_envs
 
 
 def make_env(name, seed=None):

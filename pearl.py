@@ -33,7 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from buffers import MEMORY_MODES, MultiTaskBuffer, memory_rounds
-from envs import ENV_NAMES, derive_seed, make_env, make_test_envs
+from envs import ENV_NAMES, SHIFT_TASKS, derive_seed, make_env, make_shift_envs, make_test_envs
 
 ALGO = "pearl"
 # Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
@@ -366,17 +366,40 @@ def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, ora
     shape = (len(test_envs) // runs, runs, num_episodes)  # [tasks, runs, episodes]
     result = {key: np.stack([e[key] for e in episodes], 1).reshape(shape + episodes[0][key].shape[1:])
               for key in episodes[0]}
-    result["latents"] = (mu if oracle_latents is None else oracle_latents).cpu().numpy().reshape(shape[0], runs, -1)
+    if oracle_latents is not None:
+        mu, var = oracle_latents, torch.zeros_like(oracle_latents)
+    result["latents"] = mu.cpu().numpy().reshape(shape[0], runs, -1)  # the final posterior's mean and variance
+    result["latent_variances"] = var.cpu().numpy().reshape(shape[0], runs, -1)
     return result
 
 
-def evaluate(agent, args, purpose, runs):
-    """The adaptation test on fresh test envs with its own seeds and z-noise (never the training RNG)."""
+@torch.no_grad()
+def representation_shift(agent, buffer, args, purpose):
+    """The paper's proposed mechanism, measured: do the task latents the encoder was trained on differ from
+    those it infers at test time? For each train task in SHIFT_TASKS, q(z | c) from training-style context
+    (--context-size transitions drawn from the task's memory window, as the losses draw them) against
+    q(z | c) from test-time context (the transitions of the first adaptation episodes, as many as one
+    collection round holds for inference). Own seeds: it never draws from the training RNG."""
+    shift_envs = make_shift_envs(args.env, args.seed, purpose)
+    rng = np.random.default_rng(derive_seed(args.seed, purpose, stream="shift-agent"))
+    generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream="shift-agent"))
+    contexts = [buffer.sample_context(task, args.context_size, rng) for task in SHIFT_TASKS]
+    train_mu, train_var = agent.encoder(stack_contexts(contexts, args.device))
+    test = adaptation_test(agent, shift_envs, 1, args.prior_episodes + args.posterior_episodes, args.device, generator)
+    return shift_statistics(train_mu.cpu().numpy(), train_var.cpu().numpy(), test["latents"][:, 0],
+                            test["latent_variances"][:, 0])
+
+
+def evaluate(agent, args, purpose, runs, buffer=None):
+    """The adaptation test on fresh test envs with its own seeds and z-noise (never the training RNG), and
+    with the buffer (not --oracle, which has no encoder) the representation shift."""
     test_envs = make_test_envs(args.env, args.seed, purpose, runs)
     generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream="agent"))
     oracle_latents = oracle_z([env.task for env in test_envs], args) if args.oracle else None
     result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device, generator, oracle_latents)
     result["tasks"] = test_envs[0].test_tasks
+    if buffer is not None and not args.oracle:
+        result.update(representation_shift(agent, buffer, args, purpose))
     return result
 
 
@@ -419,7 +442,7 @@ def main(argv=None):
             row = dict(iteration=iteration, env_steps=loop["env_steps"], updates=loop["updates"],
                        **elapsed(), **losses)
             end_iteration(run_dir, loop, row, losses, trained, args)  # evaluation, progress.csv, checkpoint
-        return finish_run(run_dir, args, agent)
+        return finish_run(run_dir, args, agent, buffer)
 
 
 # ----------------------------------------------------------------------------- settings checks
@@ -829,10 +852,13 @@ def end_iteration(run_dir, loop, row, losses, trained, args):
     stop_if_diverged(run_dir, loop, row, agent, losses, args)
     last = row["iteration"] == args.iterations - 1
     if (row["iteration"] + 1) % args.eval_every == 0 or last:
-        result = evaluate(agent, args, "eval", args.eval_runs)
+        result = evaluate(agent, args, "eval", args.eval_runs, buffer)
         columns = {"return": "returns", **{key: key for key in envs[0].episode_metric_keys}}  # column: result key
         row.update({f"eval_{name}_ep{e + 1}": float(result[key][..., e].mean())
                     for name, key in columns.items() for e in range(args.eval_episodes)})
+        if "shift_mmd" in result:
+            row.update(eval_shift_distance=float(result["shift_distance"].mean()),
+                       eval_shift_mmd=float(result["shift_mmd"]))
     log_iteration(run_dir, loop, row, args)
     if (row["iteration"] + 1) % args.checkpoint_every == 0 or last:
         save_checkpoint(run_dir, args, loop, trained)
@@ -854,26 +880,47 @@ def resume_hint(loop, args):
             f"python {ALGO}.py --resume {shlex.quote(loop['run_dir'])}")
 
 
+def shift_statistics(train_mu, train_var, test_mu, test_var):
+    """The representation shift between training-style and test-time latents [tasks, latent] (means and
+    variances of q(z | c)): per task, ||mu_train - mu_test|| in units of the training-style posterior's
+    spread (the root-mean variance over latent dims); over the tasks, the unbiased MMD^2 between the two
+    sets of means (Gretton et al., 2012), Gaussian kernel with the median pairwise distance as its width."""
+    distance = np.linalg.norm(train_mu - test_mu, axis=1) / np.sqrt(train_var.mean(1))
+    pooled = np.concatenate([train_mu, test_mu]).astype(np.float64)
+    squared = ((pooled[:, None] - pooled[None]) ** 2).sum(-1)
+    width2 = np.median(squared[np.triu_indices(len(pooled), 1)]) or 1.0  # all means equal: any width gives 0
+    kernel, n = np.exp(-squared / (2 * width2)), len(train_mu)
+    within = [(kernel[block].sum() - n) / (n * (n - 1)) for block in (np.s_[:n, :n], np.s_[n:, n:])]
+    mmd2 = sum(within) - 2 * kernel[:n, n:].mean()
+    return {"shift_tasks": np.array(SHIFT_TASKS), "shift_train_latents": train_mu, "shift_train_variances": train_var,
+            "shift_test_latents": test_mu, "shift_test_variances": test_var, "shift_distance": distance,
+            "shift_mmd": np.float64(mmd2)}
+
+
 def mean_losses(losses):
     return {key: float(np.mean([loss[key] for loss in losses])) for key in losses[0]}
 
 
-def final_test(agent, args, path):
-    """The final adaptation test (20 test tasks x --final-runs runs x --eval-episodes), saved compressed."""
-    result = evaluate(agent, args, "test", args.final_runs)
+def final_test(agent, args, path, buffer=None):
+    """The final adaptation test (20 test tasks x --final-runs runs x --eval-episodes; with the buffer also
+    the representation shift), saved compressed."""
+    result = evaluate(agent, args, "test", args.final_runs, buffer)
     npz = io.BytesIO()
     np.savez_compressed(npz, **result)
     write_atomically(path, npz.getbuffer())
     for key in ("returns", "success", "speed_error", "final_distance"):
         if key in result:
             print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
+    if "shift_mmd" in result:
+        print(f"representation shift: {result['shift_distance'].mean():.3f} posterior sds, "
+              f"MMD^2 {result['shift_mmd']:.4f}")
     print(f"wrote {path}")
     return result
 
 
-def finish_run(run_dir, args, agent):
+def finish_run(run_dir, args, agent, buffer):
     """The final test, then model.pt (after adaptation.npz: a model.pt means the run is complete)."""
-    final_test(agent, args, run_dir / "adaptation.npz")
+    final_test(agent, args, run_dir / "adaptation.npz", buffer)
     model = {"algo": ALGO, "config": vars(args), "model": agent.state_dict()}  # what --eval-only reads
     write_atomically(run_dir / "model.pt", torch_bytes(model))
     print(f"run folder: {run_dir}")

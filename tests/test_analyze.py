@@ -559,10 +559,14 @@ def test_plan_takes_a_flag_an_older_run_lacks_as_its_default(tmp_path, capsys):
 @pytest.mark.filterwarnings("ignore:Precision loss")  # planted runs: nearly equal values within a seed
 def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, monkeypatch):
     """K is a number: last-K groups go to dial_<env>.png (short = 1, long = all), not to arm figures, and
-    their line styles follow K."""
+    their line styles follow K. The third panel is the representation shift, from the runs that measured it."""
     for seed in (0, 1):
-        for memory, success in [("short", 0.3), ("last-2", 0.4), ("last-8", 0.5), ("long", 0.6)]:
-            make_run(tmp_path / "runs", "point", "pearl", memory, seed, success + 0.02 * seed, [1] * 5)
+        for k, (memory, success) in enumerate([("short", 0.3), ("last-2", 0.4), ("last-8", 0.5), ("long", 0.6)]):
+            folder = make_run(tmp_path / "runs", "point", "pearl", memory, seed, success + 0.02 * seed, [1] * 5)
+            if memory != "last-2":  # last-2: runs from before the measurement
+                with np.load(folder / "adaptation.npz") as data:
+                    arrays = dict(data)
+                np.savez(folder / "adaptation.npz", shift_distance=np.full(20, k + 0.1 * seed), **arrays)
     drawn = {}
     real_save = analyze.save
     monkeypatch.setattr(analyze, "save", lambda fig, path: drawn.setdefault(path.name, fig) and real_save(fig, path))
@@ -571,6 +575,9 @@ def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, mo
     line = drawn["dial_point.png"].axes[0].lines[0]
     assert list(line.get_xdata()) == [1, 2, 8, 16]  # long at twice the largest K
     np.testing.assert_allclose(line.get_ydata(), [0.31, 0.41, 0.51, 0.61])
+    shift = drawn["dial_point.png"].axes[2].lines[0]
+    assert list(shift.get_xdata()) == [1, 8, 16]
+    np.testing.assert_allclose(shift.get_ydata(), [0.05, 2.05, 3.05])
     memories = ["long", "short", "last-8", "last-2"]
     styles = [analyze.style(("point", "pearl", m, ""), memories)["linestyle"] for m in ("last-2", "last-8")]
     assert styles[0] != styles[1]

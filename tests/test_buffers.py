@@ -518,6 +518,30 @@ def test_a_weighted_window_samples_newer_rounds_more_often(monkeypatch):
     np.testing.assert_allclose(np.bincount(trajectories, minlength=3) / 7_000, [1 / 7, 2 / 7, 4 / 7], atol=0.02)
 
 
+def newest_trajectories(memory, rounds, for_inference, current_round, budget=4):
+    """The README's budget assignment: the task's `budget` newest inference trajectories, whatever their rounds."""
+    age = np.cumsum(for_inference[::-1])[::-1]
+    return for_inference & (age <= budget)
+
+
+def test_a_budget_window_keeps_the_newest_trajectories_across_rounds(monkeypatch):
+    """The budget assignment: with 3 inference trajectories per round, a budget of 4 holds the latest round
+    and the newest trajectory of the round before; RL-only data never counts against it."""
+    import buffers
+    monkeypatch.setattr(buffers, "inference_window", newest_trajectories)
+    buf = MultiTaskBuffer(1, memory="long")
+    feed = Feeder(buf)
+    starts = []
+    for round_id in range(3):
+        buf.start_collection(0)
+        starts += [feed.add(0, T=10, round_id=round_id) for _ in range(3)]
+        feed.add(0, T=10, round_id=round_id, for_inference=False)
+    batch = buf.sample_context(0, 4000, rng())
+    assert_rows_consistent(batch)
+    assert set(batch["kind"]) == {1} and buf.num_inference_transitions(0) == 40
+    assert set(batch["serial"] // 10 * 10) == set(starts[-4:])  # the four newest inference trajectories
+
+
 def test_an_added_mode_runs_and_checkpoints(monkeypatch):
     """The README's recency assignment, applied as it says: memory_rounds accepts the name, inference_window
     returns its weights; the buffer samples, and its state (a checkpoint's) restores under the same name."""

@@ -8,6 +8,7 @@ iterations equals a straight M-iteration run; signals and failed writes end with
 import csv
 import inspect
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -201,6 +202,17 @@ def test_the_shared_plumbing_is_identical_in_both_files():
     assert tails[0][1] == tails[1][1]
     for name in ("write_atomically", "save_checkpoint", "start_run", "recorded_run"):
         assert inspect.getsource(getattr(pearl, name)) == inspect.getsource(getattr(varibad, name))
+
+
+@pytest.mark.parametrize("module", [pearl, varibad])
+def test_each_algorithm_file_puts_the_algorithm_first(module):
+    """A student reads the algorithm first: the first network within 120 lines, a main of at most 40 lines,
+    and at most 500 lines above the plumbing banner (the plumbing below it is the same in both files)."""
+    source = Path(module.__file__).read_text().splitlines()
+    banner = source.index("# ============================================================================= plumbing")
+    first_network = min(i for i, line in enumerate(source) if re.match(r"(class \w+\(nn\.Module\)|def mlp)", line))
+    main_lines, _ = inspect.getsourcelines(module.main)
+    assert first_network < 120 and len(main_lines) <= 40 and banner <= 500, (first_network, len(main_lines), banner)
 
 
 def test_checkpoint_holds_every_generator_and_loads_safely(tmp_path):

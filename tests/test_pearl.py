@@ -12,7 +12,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pearl  # noqa: E402
-from envs import ENV_NAMES  # noqa: E402
+from envs import ENV_NAMES, SHIFT_TASKS  # noqa: E402
 from env_metric_checks import check_env_metrics  # noqa: E402
 
 TINY = ["--iterations", "2", "--rl-updates-per-iter", "3", "--tasks-per-iter", "2", "--meta-batch", "2",
@@ -77,7 +77,13 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     tasks, runs, episodes, latent = 20, 2, 5, 5
     assert result["returns"].shape == (tasks, runs, episodes)
     assert result["success"].shape == (tasks, runs, episodes)
-    assert result["latents"].shape == (tasks, runs, latent)
+    assert result["latents"].shape == result["latent_variances"].shape == (tasks, runs, latent)
+    shift_tasks = len(SHIFT_TASKS)  # the representation shift: per train task, and MMD^2 over them
+    assert result["shift_tasks"].tolist() == list(SHIFT_TASKS)
+    for key in ("shift_train_latents", "shift_train_variances", "shift_test_latents", "shift_test_variances"):
+        assert result[key].shape == (shift_tasks, latent), key
+    assert result["shift_distance"].shape == (shift_tasks,) and result["shift_mmd"].shape == ()
+    assert all(math.isfinite(float(row[c])) for row in rows for c in ("eval_shift_distance", "eval_shift_mmd"))
     assert result["tasks"].shape == (tasks, 1 if env == "cheetah" else 2)
     assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
     assert all(np.isfinite(result[key]).all() for key in result.files)
@@ -85,6 +91,20 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     check_env_metrics(env, result, rows)
     checkpoint = torch.load(run_dir / "model.pt", weights_only=False)
     assert checkpoint["model"]["actor.net.0.weight"].shape[1] == OBS_DIM[env] + latent
+
+
+def test_shift_is_the_mean_distance_in_posterior_sds_and_mmd_grows_with_the_shift():
+    """shift_statistics: ||mu_train - mu_test|| / sqrt(mean var_train) per task; the unbiased MMD^2 is near 0
+    for two sets of means from one distribution and large for sets three spreads apart."""
+    rng = np.random.default_rng(0)
+    train_mu = rng.standard_normal((20, 5))
+    train_var = np.full((20, 5), 4.0)
+    stats = pearl.shift_statistics(train_mu, train_var, train_mu + [3.0, 0, 0, 0, 0], train_var)
+    np.testing.assert_allclose(stats["shift_distance"], 1.5)  # 3 apart, sd 2
+    same = pearl.shift_statistics(train_mu, train_var, rng.standard_normal((20, 5)), train_var)["shift_mmd"]
+    apart = pearl.shift_statistics(train_mu, train_var, rng.standard_normal((20, 5)) + 3.0, train_var)["shift_mmd"]
+    assert abs(same) < 0.05 and apart > 0.5
+    assert pearl.shift_statistics(train_mu[:2] * 0, train_var[:2], train_mu[:2] * 0, train_var[:2])["shift_mmd"] == 0
 
 
 def test_eval_only_reproduces_stored_adaptation(tiny_runs):
@@ -197,6 +217,8 @@ def test_oracle_feeds_the_true_task_and_trains_no_encoder(tmp_path):
     np.testing.assert_allclose(result["latents"][..., :2], np.repeat(result["tasks"][:, None], 2, axis=1), rtol=1e-6)
     assert np.all(result["latents"][..., 2:] == 0)
     assert all(float(row["kl"]) == 0 for row in read_progress(run_dir))
+    assert not any(key.startswith("shift_") for key in result.files)  # no encoder, no representation shift
+    assert "eval_shift_mmd" not in read_progress(run_dir)[0]
     model = torch.load(run_dir / "model.pt", weights_only=True)
     torch.manual_seed(0)  # the training run's seed: the same initial encoder
     _, args = pearl.parse_args(TINY + ["--env", "point"])

@@ -13,7 +13,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import varibad  # noqa: E402
 from buffers import MultiTaskBuffer  # noqa: E402
-from envs import ENV_NAMES, make_env  # noqa: E402
+from envs import ENV_NAMES, SHIFT_TASKS, make_env  # noqa: E402
 from env_metric_checks import check_env_metrics  # noqa: E402
 
 TINY = ["--iterations", "2", "--rl-updates-per-iter", "3", "--vae-updates-per-iter", "2", "--tasks-per-iter", "10",
@@ -158,7 +158,13 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     tasks, runs, episodes, latent = 20, 2, 5, 5
     assert result["returns"].shape == (tasks, runs, episodes)
     assert result["success"].shape == (tasks, runs, episodes)
-    assert result["latents"].shape == (tasks, runs, latent)
+    assert result["latents"].shape == result["latent_variances"].shape == (tasks, runs, latent)
+    shift_tasks = len(SHIFT_TASKS)  # the representation shift: per train task, and MMD^2 over them
+    assert result["shift_tasks"].tolist() == list(SHIFT_TASKS)
+    for key in ("shift_train_latents", "shift_train_variances", "shift_test_latents", "shift_test_variances"):
+        assert result[key].shape == (shift_tasks, latent), key
+    assert result["shift_distance"].shape == (shift_tasks,) and result["shift_mmd"].shape == ()
+    assert all(math.isfinite(float(row[c])) for row in rows for c in ("eval_shift_distance", "eval_shift_mmd"))
     assert result["tasks"].shape == (tasks, 1 if env == "cheetah" else 2)
     assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
     assert all(np.isfinite(result[key]).all() for key in result.files)
