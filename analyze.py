@@ -840,6 +840,104 @@ def verdict_rows(groups):
     return rows
 
 
+# The memory dial (last-K runs at the defaults, short = 1, long = all): K is a number, so the question is
+# how a value moves along K. Per seed, the least-squares slope of the value against log2 K over the dial's
+# points (all = twice the largest K), with the t interval over seeds; a claim of no effect is supported
+# when the interval lies within +-margin / 4 per doubling (the whole 1..16 range, four doublings, moving by
+# less than the margin). Across runs, whether the shift predicts adaptation: Spearman's rank correlation of
+# the two over every dial run of an algorithm, with the Fisher-z interval (Bonett & Wright's standard
+# error), the claim ("<": a larger shift, a worse adaptation) labelled by the same rule.
+SHIFT_MARGIN = 0.5  # posterior sds across the dial's range, declared before any dial run was measured
+DIAL_CLAIMS = {"pearl": {"adaptation": "<", "shift": ">"}, "varibad": {"adaptation": "=", "shift": "="}}
+
+
+def dial_points(groups, env, algo):
+    """{seed: [(log2 K, adaptation, shift or NaN), ...]} of the dial runs of (env, algo) at the defaults."""
+    cells = {key: runs for key, runs in groups.items() if key[:2] == (env, algo) and not key[3]
+             and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)}
+    finite = [memory_rounds(key[2]) for key in cells if memory_rounds(key[2])]
+    if not any(is_dial(key[2]) for key in cells):
+        return {}
+    metric = "returns" if env == "cheetah" else "success"
+    points = defaultdict(list)
+    for key, runs in cells.items():
+        x = float(np.log2(memory_rounds(key[2]) or 2 * max(finite)))
+        adaptation, shift = seed_values(runs, env, metric, ALL_EPISODES), shift_values(runs)
+        for seed, value in adaptation.items():
+            points[seed].append((x, value, shift.get(seed, np.nan)))
+    return dict(points)
+
+
+def slope_interval(points, column):
+    """Per seed the slope of `column` (1: adaptation, 2: shift) against log2 K; their mean and t interval."""
+    slopes = []
+    for rows in points.values():
+        xs, ys = np.array([r[0] for r in rows]), np.array([r[column] for r in rows])
+        keep = np.isfinite(ys)
+        if keep.sum() >= 2 and np.ptp(xs[keep]) > 0:
+            slopes.append(float(np.polyfit(xs[keep], ys[keep], 1)[0]))
+    if len(slopes) < 2:
+        return None
+    interval = stats.ttest_1samp(slopes, 0.0).confidence_interval(CONFIDENCE)
+    return slopes, float(np.mean(slopes)), float(interval.low), float(interval.high)
+
+
+def rank_correlation(xs, ys):
+    """Spearman's rho of xs and ys and its Fisher-z interval, se = sqrt((1 + rho^2 / 2) / (n - 3))."""
+    rho = float(stats.spearmanr(xs, ys).statistic)
+    se = np.sqrt((1 + rho ** 2 / 2) / (len(xs) - 3))
+    z, q = np.arctanh(np.clip(rho, -0.999999, 0.999999)), stats.norm.ppf(0.5 + CONFIDENCE / 2)
+    return rho, float(np.tanh(z - q * se)), float(np.tanh(z + q * se))
+
+
+def dial_rows(groups):
+    """The dial's verdicts per (env, algo): adaptation against K, the shift against K, and the shift against
+    adaptation across runs."""
+    rows = []
+    for env, algo in sorted({key[:2] for key in groups if is_dial(key[2]) and not key[3]}):
+        points = dial_points(groups, env, algo)
+        metric = "returns" if env == "cheetah" else "success"
+        claims = DIAL_CLAIMS.get(algo, {"adaptation": "=", "shift": "="})
+        for what, column, margin in (("adaptation", 1, MARGINS[metric] / 4), ("shift", 2, SHIFT_MARGIN / 4)):
+            found = slope_interval(points, column)
+            if found:
+                slopes, mean, low, high = found
+                sign = 1 if claims[what] == ">" else -1
+                rows.append(dict(env=env, algo=algo, what=f"{what} per doubling of K", claim=claims[what],
+                                 values=slopes, estimate=mean, low=low, high=high, margin=margin,
+                                 label=label(low, high, "=" if claims[what] == "=" else ">", sign, margin),
+                                 test=f"slope per seed, t interval over seeds {','.join(map(str, sorted(points)))}"))
+        pairs = [(r[2], r[1]) for rows_ in points.values() for r in rows_ if np.isfinite(r[2])]
+        if len(pairs) >= 5:
+            rho, low, high = rank_correlation(*zip(*pairs))
+            rows.append(dict(env=env, algo=algo, what="shift against adaptation (Spearman)", claim="<", values=[],
+                             estimate=rho, low=low, high=high, margin=0.0, label=label(low, high, ">", -1, 0.0),
+                             test=f"{len(pairs)} runs, Fisher-z interval"))
+    return rows
+
+
+def dial_table(groups):
+    """The dial's verdict table (no lines without dial runs)."""
+    rows = dial_rows(groups)
+    if not rows:
+        return []
+    rule = ("The memory dial (last-K runs at the defaults; short is K = 1, long is all, placed at twice the "
+            "largest K): the metric over episodes 1-5 and the final test's representation shift (posterior sds). "
+            "Per seed, the least-squares slope against log2 K, with the t interval over seeds; no effect means "
+            "within ±margin / 4 per doubling. The shift against adaptation: Spearman's rho over the runs, with "
+            "its Fisher-z interval. The labels follow the rule above.")
+    lines = ["", textwrap.fill(rule, 110), "",
+             "| env | algo | quantity | claim | per seed | estimate [95% CI] | test | verdict |", "|" + " --- |" * 8]
+    names = {"<": "falls", ">": "grows", "=": "no effect"}
+    for row in rows:
+        claim = names[row["claim"]] + (f" (±{row['margin']:g})" if row["claim"] == "=" else "")
+        lines.append(" | ".join([f"| {row['env']}", row["algo"], row["what"], claim,
+                                 " ".join(f"{v:+.3f}" for v in row["values"]) or "–",
+                                 f"{row['estimate']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]", row["test"],
+                                 f"**{row['label']}**"]) + " |")
+    return lines
+
+
 def compared_cells(cell_a, cell_b):
     """ "pearl short − long (setting)" when the cells differ in memory only, else both cells in full."""
     def cell(algo, memory, setting):
@@ -880,7 +978,8 @@ def write_verdicts(groups, path):
             "to decide: the seeds per cell at which an inconclusive verdict would be decided if the observed "
             "mean and sample std held.")
     text = "\n".join(["<!-- written by analyze.py from the run folders; regenerate, do not edit -->",
-                      *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "", *lines, ""])
+                      *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "", *lines,
+                      *dial_table(groups), ""])
     path.write_text(text, encoding="utf-8")
     log(f"wrote {path}")
 

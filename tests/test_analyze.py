@@ -583,6 +583,34 @@ def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, mo
     assert styles[0] != styles[1]
 
 
+@pytest.mark.filterwarnings("ignore:Precision loss")  # planted runs: nearly equal values within a seed
+def test_the_dial_verdicts_read_slopes_against_k_and_the_rank_correlation_of_shift_and_adaptation(tmp_path):
+    """Planted: PEARL's success falls by 0.05 per doubling of K while its shift grows by 0.5; VariBAD's
+    success and shift stay flat. The slopes, their labels and the Spearman row follow."""
+    dial = [("short", 0), ("last-2", 1), ("last-4", 2), ("last-8", 3), ("long", 4)]  # log2 K (all = 16)
+    for seed in (0, 1, 2):
+        for memory, x in dial:
+            for algo, success, shift in (("pearl", 0.6 - 0.05 * x, 0.5 * x), ("varibad", 0.5, 0.2)):
+                success += 0.003 * seed * (x - 2) * (algo == "pearl") + 0.001 * seed
+                folder = make_run(tmp_path, "point", algo, memory, seed, success, [1] * 5)
+                with np.load(folder / "adaptation.npz") as data:
+                    arrays = dict(data)
+                np.savez(folder / "adaptation.npz", shift_distance=np.full(20, shift + 0.01 * seed), **arrays)
+    runs, _ = analyze.load_runs(tmp_path)
+    rows = {(row["algo"], row["what"]): row for row in analyze.dial_rows(analyze.group_runs(runs))}
+    falls = rows[("pearl", "adaptation per doubling of K")]
+    assert falls["estimate"] == pytest.approx(-0.05, abs=0.004) and falls["label"] == "supported"
+    grows = rows[("pearl", "shift per doubling of K")]
+    assert grows["estimate"] == pytest.approx(0.5) and grows["label"] == "supported"
+    assert rows[("pearl", "shift against adaptation (Spearman)")]["estimate"] < -0.9
+    assert rows[("pearl", "shift against adaptation (Spearman)")]["label"] == "supported"
+    flat = rows[("varibad", "adaptation per doubling of K")]
+    assert flat["estimate"] == pytest.approx(0, abs=1e-9) and flat["label"] == "supported"
+    assert rows[("varibad", "shift per doubling of K")]["label"] == "supported"
+    table = analyze.dial_table(analyze.group_runs(runs))
+    assert sum(line.startswith("| point |") for line in table) == len(rows) == 6
+
+
 def test_a_new_flag_recorded_at_its_resolved_default_pools_with_runs_from_before_it(tmp_path):
     """--critic-lr resolves to --lr: a run recording 3e-4 is the same experiment as one from before the flag."""
     make_run(tmp_path, "point", "pearl", "short", 0, 0.4, [1] * 5)  # no critic_lr key
