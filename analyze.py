@@ -447,7 +447,7 @@ def plot_arm(groups, env, algo, name, members, base, out):
 
 
 def shift_values(runs):
-    """{seed: the mean representation shift (posterior sds) of the final test} for the runs that measured it."""
+    """{seed: the final test's mean representation shift (between-task spreads)} for the runs that measured it."""
     return {run["seed"]: float(run["adaptation"]["shift_distance"].mean()) for run in runs
             if "shift_distance" in run["adaptation"]}
 
@@ -465,7 +465,7 @@ def plot_memory_dial(groups, out):
         metric = "returns" if env == "cheetah" else "success"
         panels = [(lambda runs: seed_values(runs, env, metric, ALL_EPISODES), f"{METRIC_NAMES[metric]} (episodes 1-5)"),
                   (lambda runs: seed_values(runs, env, metric, (2,)), f"{METRIC_NAMES[metric]} (episode 2)"),
-                  (shift_values, "representation shift (posterior sds)")]
+                  (shift_values, "representation shift (between-task spreads)")]
         fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.6), squeeze=False, layout="constrained")
         for ax, (values_of, ylabel) in zip(axes[0], panels):
             for algo in sorted({key[1] for key in cells}):
@@ -847,7 +847,9 @@ def verdict_rows(groups):
 # less than the margin). Across runs, whether the shift predicts adaptation: Spearman's rank correlation of
 # the two over every dial run of an algorithm, with the Fisher-z interval (Bonett & Wright's standard
 # error), the claim ("<": a larger shift, a worse adaptation) labelled by the same rule.
-SHIFT_MARGIN = 0.5  # posterior sds across the dial's range, declared before any dial run was measured
+# The shift's margin across the dial's range, in between-task spreads (0: the test-time latent where training
+# put the task; about 1.4: as far off as another task), declared before any run of a K other than 1.
+SHIFT_MARGIN = 0.2
 DIAL_CLAIMS = {"pearl": {"adaptation": "<", "shift": ">"}, "varibad": {"adaptation": "=", "shift": "="}}
 
 
@@ -922,7 +924,8 @@ def dial_table(groups):
     if not rows:
         return []
     rule = ("The memory dial (last-K runs at the defaults; short is K = 1, long is all, placed at twice the "
-            "largest K): the metric over episodes 1-5 and the final test's representation shift (posterior sds). "
+            "largest K): the metric over episodes 1-5 and the final test's representation shift (in between-task "
+            "spreads). "
             "Per seed, the least-squares slope against log2 K, with the t interval over seeds; no effect means "
             "within ±margin / 4 per doubling. The shift against adaptation: Spearman's rho over the runs, with "
             "its Fisher-z interval. The labels follow the rule above.")

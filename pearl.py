@@ -882,10 +882,16 @@ def resume_hint(loop, args):
 
 def shift_statistics(train_mu, train_var, test_mu, test_var):
     """The representation shift between training-style and test-time latents [tasks, latent] (means and
-    variances of q(z | c)): per task, ||mu_train - mu_test|| in units of the training-style posterior's
-    spread (the root-mean variance over latent dims); over the tasks, the unbiased MMD^2 between the two
-    sets of means (Gretton et al., 2012), Gaussian kernel with the median pairwise distance as its width."""
-    distance = np.linalg.norm(train_mu - test_mu, axis=1) / np.sqrt(train_var.mean(1))
+    variances of q(z | c)). Per task, ||mu_train - mu_test|| in units of the spread between tasks (the
+    root-mean-square distance of the training-style means from their centre: 0 puts the task where training
+    put it, about 1.4 as far off as another task) and, as `shift_distance_sd`, in units of the
+    training-style posterior's spread (root-mean variance over latent dims). Over the tasks, the unbiased
+    MMD^2 between the two sets of means (Gretton et al., 2012), Gaussian kernel with the median pairwise
+    distance as its width."""
+    gap = np.linalg.norm(train_mu - test_mu, axis=1)
+    between_tasks = np.sqrt(((train_mu - train_mu.mean(0)) ** 2).sum(1).mean())
+    with np.errstate(divide="ignore", invalid="ignore"):  # an encoder that ignores the task: NaN, not a number
+        distance = gap / between_tasks
     pooled = np.concatenate([train_mu, test_mu]).astype(np.float64)
     squared = ((pooled[:, None] - pooled[None]) ** 2).sum(-1)
     width2 = np.median(squared[np.triu_indices(len(pooled), 1)]) or 1.0  # all means equal: any width gives 0
@@ -894,7 +900,7 @@ def shift_statistics(train_mu, train_var, test_mu, test_var):
     mmd2 = sum(within) - 2 * kernel[:n, n:].mean()
     return {"shift_tasks": np.array(SHIFT_TASKS), "shift_train_latents": train_mu, "shift_train_variances": train_var,
             "shift_test_latents": test_mu, "shift_test_variances": test_var, "shift_distance": distance,
-            "shift_mmd": np.float64(mmd2)}
+            "shift_distance_sd": gap / np.sqrt(train_var.mean(1)), "shift_mmd": np.float64(mmd2)}
 
 
 def mean_losses(losses):
@@ -912,7 +918,7 @@ def final_test(agent, args, path, buffer=None):
         if key in result:
             print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
     if "shift_mmd" in result:
-        print(f"representation shift: {result['shift_distance'].mean():.3f} posterior sds, "
+        print(f"representation shift: {result['shift_distance'].mean():.3f} between-task spreads, "
               f"MMD^2 {result['shift_mmd']:.4f}")
     print(f"wrote {path}")
     return result

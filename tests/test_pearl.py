@@ -82,7 +82,8 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert result["shift_tasks"].tolist() == list(SHIFT_TASKS)
     for key in ("shift_train_latents", "shift_train_variances", "shift_test_latents", "shift_test_variances"):
         assert result[key].shape == (shift_tasks, latent), key
-    assert result["shift_distance"].shape == (shift_tasks,) and result["shift_mmd"].shape == ()
+    assert result["shift_distance"].shape == result["shift_distance_sd"].shape == (shift_tasks,)
+    assert result["shift_mmd"].shape == ()
     assert all(math.isfinite(float(row[c])) for row in rows for c in ("eval_shift_distance", "eval_shift_mmd"))
     assert result["tasks"].shape == (tasks, 1 if env == "cheetah" else 2)
     assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
@@ -93,14 +94,18 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert checkpoint["model"]["actor.net.0.weight"].shape[1] == OBS_DIM[env] + latent
 
 
-def test_shift_is_the_mean_distance_in_posterior_sds_and_mmd_grows_with_the_shift():
-    """shift_statistics: ||mu_train - mu_test|| / sqrt(mean var_train) per task; the unbiased MMD^2 is near 0
-    for two sets of means from one distribution and large for sets three spreads apart."""
+def test_shift_is_measured_against_the_spread_between_tasks_and_mmd_grows_with_the_shift():
+    """shift_statistics: ||mu_train - mu_test|| per task over the spread between the tasks' training-style
+    means, and over sqrt(mean var_train); the unbiased MMD^2 is near 0 for two sets of means from one
+    distribution and large for sets three spreads apart."""
+    train_mu = np.zeros((20, 5))
+    train_mu[:, 0] = np.tile([1.0, -1.0], 10)  # centre 0, every task 1 from it: a spread of 1
+    train_var = np.full((20, 5), 4.0)
+    stats = pearl.shift_statistics(train_mu, train_var, train_mu + [0, 0.5, 0, 0, 0], train_var)
+    np.testing.assert_allclose(stats["shift_distance"], 0.5)
+    np.testing.assert_allclose(stats["shift_distance_sd"], 0.25)  # sd 2
     rng = np.random.default_rng(0)
     train_mu = rng.standard_normal((20, 5))
-    train_var = np.full((20, 5), 4.0)
-    stats = pearl.shift_statistics(train_mu, train_var, train_mu + [3.0, 0, 0, 0, 0], train_var)
-    np.testing.assert_allclose(stats["shift_distance"], 1.5)  # 3 apart, sd 2
     same = pearl.shift_statistics(train_mu, train_var, rng.standard_normal((20, 5)), train_var)["shift_mmd"]
     apart = pearl.shift_statistics(train_mu, train_var, rng.standard_normal((20, 5)) + 3.0, train_var)["shift_mmd"]
     assert abs(same) < 0.05 and apart > 0.5

@@ -163,7 +163,8 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert result["shift_tasks"].tolist() == list(SHIFT_TASKS)
     for key in ("shift_train_latents", "shift_train_variances", "shift_test_latents", "shift_test_variances"):
         assert result[key].shape == (shift_tasks, latent), key
-    assert result["shift_distance"].shape == (shift_tasks,) and result["shift_mmd"].shape == ()
+    assert result["shift_distance"].shape == result["shift_distance_sd"].shape == (shift_tasks,)
+    assert result["shift_mmd"].shape == ()
     assert all(math.isfinite(float(row[c])) for row in rows for c in ("eval_shift_distance", "eval_shift_mmd"))
     assert result["tasks"].shape == (tasks, 1 if env == "cheetah" else 2)
     assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
