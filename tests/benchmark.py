@@ -410,6 +410,32 @@ def bench_checkpoint(args):
     return rows
 
 
+def bench_shift(args):
+    """What the representation-shift measurement adds to a periodic evaluation (1 run per test task), per env
+    and algorithm at the defaults, on the buffer of a default-budget run (filled_run)."""
+    import torch
+
+    import pearl
+    import varibad
+
+    torch.set_num_threads(1)
+    rows = []
+    for module in (pearl, varibad):
+        for env_name in ("point", "cheetah", "ant"):
+            run_args, _, (agent, _, buffer, _, _) = filled_run(module, env_name)
+            seconds = {}
+            for label, with_buffer in (("evaluation", None), ("evaluation + shift", buffer)):
+                start = time.perf_counter()
+                module.evaluate(agent, run_args, "eval", run_args.eval_runs, with_buffer)
+                seconds[label] = time.perf_counter() - start
+            extra = seconds["evaluation + shift"] - seconds["evaluation"]
+            rows.append([module.__name__, env_name, f"{seconds['evaluation']:.1f}", f"{extra:.1f}",
+                         f"{extra / seconds['evaluation']:.0%}", str(run_args.eval_every)])
+    print_table("periodic evaluation without and with the representation shift (s, --threads 1)",
+                ["algo", "env", "evaluation s", "shift adds s", "shift / evaluation", "eval every"], rows)
+    return rows
+
+
 def bench_busy(args):
     """A short run's wall time beside one busy process (a Python loop on one core), with the default
     --threads and with 1 and 2 threads. Two threads wait on each other when the other core is taken."""
@@ -446,6 +472,7 @@ SECTIONS = {
     "pearl": bench_pearl,
     "varibad": bench_varibad,
     "checkpoint": bench_checkpoint,
+    "shift": bench_shift,
     "busy": bench_busy,
 }
 
