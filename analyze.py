@@ -843,10 +843,12 @@ def verdict_rows(groups):
 # The memory dial (last-K runs at the defaults, short = 1, long = all): K is a number, so the question is
 # how a value moves along K. Per seed, the least-squares slope of the value against log2 K over the dial's
 # points (all = twice the largest K), with the t interval over seeds; a claim of no effect is supported
-# when the interval lies within +-margin / 4 per doubling (the whole 1..16 range, four doublings, moving by
-# less than the margin). Across runs, whether the shift predicts adaptation: Spearman's rank correlation of
-# the two over every dial run of an algorithm, with the Fisher-z interval (Bonett & Wright's standard
-# error), the claim ("<": a larger shift, a worse adaptation) labelled by the same rule.
+# when the interval lies within +-margin / d per doubling, d the dial's doublings (4 for K = 1..8 and all
+# at 16: the whole range moving by less than the margin). Across runs, whether the shift predicts
+# adaptation: Spearman's rank correlation of the two over every dial run of an algorithm, with the Fisher-z
+# interval (Bonett & Wright's standard error), the claim (negative: a larger shift, a worse adaptation)
+# labelled by the same rule. The paper's predictions: PEARL adapts worse and shifts more as K grows,
+# VariBAD's belief is robust to K.
 # The shift's margin across the dial's range, in between-task spreads (0: the test-time latent where training
 # put the task; about 1.4: as far off as another task), declared before any run of a K other than 1.
 SHIFT_MARGIN = 0.2
@@ -871,17 +873,18 @@ def dial_points(groups, env, algo):
 
 
 def slope_interval(points, column):
-    """Per seed the slope of `column` (1: adaptation, 2: shift) against log2 K; their mean and t interval."""
-    slopes = []
-    for rows in points.values():
+    """Per seed the slope of `column` (1: adaptation, 2: shift) against log2 K: {seed: slope}, their mean
+    and t interval (None below two seeds with two points each)."""
+    slopes = {}
+    for seed, rows in sorted(points.items()):
         xs, ys = np.array([r[0] for r in rows]), np.array([r[column] for r in rows])
         keep = np.isfinite(ys)
         if keep.sum() >= 2 and np.ptp(xs[keep]) > 0:
-            slopes.append(float(np.polyfit(xs[keep], ys[keep], 1)[0]))
+            slopes[seed] = float(np.polyfit(xs[keep], ys[keep], 1)[0])
     if len(slopes) < 2:
         return None
-    interval = stats.ttest_1samp(slopes, 0.0).confidence_interval(CONFIDENCE)
-    return slopes, float(np.mean(slopes)), float(interval.low), float(interval.high)
+    interval = stats.ttest_1samp(list(slopes.values()), 0.0).confidence_interval(CONFIDENCE)
+    return slopes, float(np.mean(list(slopes.values()))), float(interval.low), float(interval.high)
 
 
 def rank_correlation(xs, ys):
@@ -900,21 +903,23 @@ def dial_rows(groups):
         points = dial_points(groups, env, algo)
         metric = "returns" if env == "cheetah" else "success"
         claims = DIAL_CLAIMS.get(algo, {"adaptation": "=", "shift": "="})
-        for what, column, margin in (("adaptation", 1, MARGINS[metric] / 4), ("shift", 2, SHIFT_MARGIN / 4)):
+        doublings = np.ptp([r[0] for rows_ in points.values() for r in rows_])  # 1 to all: 4 for K up to 8
+        for what, column, margin in (("adaptation", 1, MARGINS[metric] / doublings),
+                                     ("shift", 2, SHIFT_MARGIN / doublings)):
             found = slope_interval(points, column)
             if found:
                 slopes, mean, low, high = found
                 sign = 1 if claims[what] == ">" else -1
                 rows.append(dict(env=env, algo=algo, what=f"{what} per doubling of K", claim=claims[what],
-                                 values=slopes, estimate=mean, low=low, high=high, margin=margin,
+                                 values=list(slopes.values()), estimate=mean, low=low, high=high, margin=margin,
                                  label=label(low, high, "=" if claims[what] == "=" else ">", sign, margin),
-                                 test=f"slope per seed, t interval over seeds {','.join(map(str, sorted(points)))}"))
+                                 test=f"slope per seed, t interval over seeds {','.join(map(str, slopes))}"))
         pairs = [(r[2], r[1]) for rows_ in points.values() for r in rows_ if np.isfinite(r[2])]
-        if len(pairs) >= 5:
+        if len(pairs) >= 5:  # pooled over K: a common trend along K alone also correlates them
             rho, low, high = rank_correlation(*zip(*pairs))
-            rows.append(dict(env=env, algo=algo, what="shift against adaptation (Spearman)", claim="<", values=[],
-                             estimate=rho, low=low, high=high, margin=0.0, label=label(low, high, ">", -1, 0.0),
-                             test=f"{len(pairs)} runs, Fisher-z interval"))
+            rows.append(dict(env=env, algo=algo, what="shift against adaptation (Spearman, runs of every K)",
+                             claim="-", values=[], estimate=rho, low=low, high=high, margin=0.0,
+                             label=label(low, high, ">", -1, 0.0), test=f"{len(pairs)} runs, Fisher-z interval"))
     return rows
 
 
@@ -927,11 +932,12 @@ def dial_table(groups):
             "largest K): the metric over episodes 1-5 and the final test's representation shift (in between-task "
             "spreads). "
             "Per seed, the least-squares slope against log2 K, with the t interval over seeds; no effect means "
-            "within ±margin / 4 per doubling. The shift against adaptation: Spearman's rho over the runs, with "
-            "its Fisher-z interval. The labels follow the rule above.")
+            "within ±margin per doubling, the margin spread over the dial's doublings. The shift against "
+            "adaptation: Spearman's rho over the runs of every K, with its Fisher-z interval (pooled over K, so "
+            "a shared trend along K alone also makes it negative). The labels follow the rule above.")
     lines = ["", textwrap.fill(rule, 110), "",
              "| env | algo | quantity | claim | per seed | estimate [95% CI] | test | verdict |", "|" + " --- |" * 8]
-    names = {"<": "falls", ">": "grows", "=": "no effect"}
+    names = {"<": "falls", ">": "grows", "=": "no effect", "-": "negative"}
     for row in rows:
         claim = names[row["claim"]] + (f" (±{row['margin']:g})" if row["claim"] == "=" else "")
         lines.append(" | ".join([f"| {row['env']}", row["algo"], row["what"], claim,

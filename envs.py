@@ -32,7 +32,7 @@ VELOCITY_BAND = 0.5  # cheetah's sparse bonus: |v - v*| <= 0.5
 SEED_PURPOSES = ("train", "eval", "test")  # training envs, periodic evaluation, final adaptation test
 SEED_STREAMS = ("env", "agent", "shift-env", "shift-agent")  # an env's resets, the agent's own noise (PEARL's
 # z at evaluation), and the same two for the representation-shift measurement on train tasks
-SHIFT_TASKS = tuple(range(0, 80, 4))  # the 20 train tasks whose representation shift is measured (every 4th)
+SHIFT_TASKS = tuple(range(0, 80, 4))  # the 20 train tasks whose representation shift is measured: 0, 4, .., 76
 
 
 def derive_seed(run_seed, purpose, task=0, run=0, stream="env"):

@@ -378,8 +378,10 @@ def representation_shift(agent, buffer, args, purpose):
     """The paper's proposed mechanism, measured: do the task latents the encoder was trained on differ from
     those it infers at test time? For each train task in SHIFT_TASKS, q(z | c) from training-style context
     (--context-size transitions drawn from the task's memory window, as the losses draw them) against
-    q(z | c) from test-time context (the transitions of the first adaptation episodes, as many as one
-    collection round holds for inference). Own seeds: it never draws from the training RNG."""
+    q(z | c) from test-time context (all transitions of the first adaptation episodes, as many episodes as
+    one collection round gives the context, all used as at test: on the MuJoCo envs more transitions than
+    --context-size, which narrows the product of Gaussians while its mean stays a precision-weighted
+    average; `--encoder gru` also reads a longer sequence). Own seeds: it never draws from the training RNG."""
     shift_envs = make_shift_envs(args.env, args.seed, purpose)
     rng = np.random.default_rng(derive_seed(args.seed, purpose, stream="shift-agent"))
     generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream="shift-agent"))
@@ -882,22 +884,23 @@ def resume_hint(loop, args):
 
 def shift_statistics(train_mu, train_var, test_mu, test_var):
     """The representation shift between training-style and test-time latents [tasks, latent] (means and
-    variances of q(z | c)). Per task, ||mu_train - mu_test|| in units of the spread between tasks (the
-    root-mean-square distance of the training-style means from their centre: 0 puts the task where training
-    put it, about 1.4 as far off as another task) and, as `shift_distance_sd`, in units of the
-    training-style posterior's spread (root-mean variance over latent dims). Over the tasks, the unbiased
-    MMD^2 between the two sets of means (Gretton et al., 2012), Gaussian kernel with the median pairwise
-    distance as its width."""
+    variances of q(z | c)), row i of both from the same task. Per task, ||mu_train - mu_test|| in units of
+    the spread between tasks (the root-mean-square distance of the training-style means from their centre:
+    0 puts the task where training put it, about 1.4 as far off as another task) and, as
+    `shift_distance_sd`, in units of the training-style posterior's spread (root-mean variance over latent
+    dims). Over the tasks, MMD^2 between the two sets of means: Gretton et al.'s (2012) unbiased estimate
+    for paired samples (no i = j terms, so no shift gives 0), Gaussian kernel whose width is the median
+    distance between training-style means; it sees the distribution of latents move, not tasks swapped."""
     gap = np.linalg.norm(train_mu - test_mu, axis=1)
     between_tasks = np.sqrt(((train_mu - train_mu.mean(0)) ** 2).sum(1).mean())
-    with np.errstate(divide="ignore", invalid="ignore"):  # an encoder that ignores the task: NaN, not a number
-        distance = gap / between_tasks
+    distance = gap / between_tasks if between_tasks > 0 else np.full_like(gap, np.nan)  # NaN: z ignores the task
     pooled = np.concatenate([train_mu, test_mu]).astype(np.float64)
-    squared = ((pooled[:, None] - pooled[None]) ** 2).sum(-1)
-    width2 = np.median(squared[np.triu_indices(len(pooled), 1)]) or 1.0  # all means equal: any width gives 0
-    kernel, n = np.exp(-squared / (2 * width2)), len(train_mu)
-    within = [(kernel[block].sum() - n) / (n * (n - 1)) for block in (np.s_[:n, :n], np.s_[n:, n:])]
-    mmd2 = sum(within) - 2 * kernel[:n, n:].mean()
+    squared, n = ((pooled[:, None] - pooled[None]) ** 2).sum(-1), len(train_mu)
+    width2 = np.median(squared[:n, :n][np.triu_indices(n, 1)]) or 1.0  # all means equal: any width gives 0
+    kernel = np.exp(-squared / (2 * width2))
+    off_diagonal = [(block.sum() - np.trace(block)) / (n * (n - 1))
+                    for block in (kernel[:n, :n], kernel[n:, n:], kernel[:n, n:])]
+    mmd2 = off_diagonal[0] + off_diagonal[1] - 2 * off_diagonal[2]
     return {"shift_tasks": np.array(SHIFT_TASKS), "shift_train_latents": train_mu, "shift_train_variances": train_var,
             "shift_test_latents": test_mu, "shift_test_variances": test_var, "shift_distance": distance,
             "shift_distance_sd": gap / np.sqrt(train_var.mean(1)), "shift_mmd": np.float64(mmd2)}

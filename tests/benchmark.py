@@ -424,11 +424,13 @@ def bench_shift(args):
         for env_name in ("point", "cheetah", "ant"):
             run_args, _, (agent, _, buffer, _, _) = filled_run(module, env_name)
             seconds = {}
-            for label, with_buffer in (("evaluation", None), ("evaluation + shift", buffer)):
+            for label, measure in (("evaluation", lambda: module.evaluate(agent, run_args, "eval", run_args.eval_runs)),
+                                   ("shift", lambda: module.representation_shift(agent, buffer, run_args, "eval"))):
+                measure()  # a warm-up call first: the first one pays for imports and allocations
                 start = time.perf_counter()
-                module.evaluate(agent, run_args, "eval", run_args.eval_runs, with_buffer)
+                measure()
                 seconds[label] = time.perf_counter() - start
-            extra = seconds["evaluation + shift"] - seconds["evaluation"]
+            extra = seconds["shift"]
             rows.append([module.__name__, env_name, f"{seconds['evaluation']:.1f}", f"{extra:.1f}",
                          f"{extra / seconds['evaluation']:.0%}", str(run_args.eval_every)])
     print_table("periodic evaluation without and with the representation shift (s, --threads 1)",

@@ -602,8 +602,8 @@ def test_the_dial_verdicts_read_slopes_against_k_and_the_rank_correlation_of_shi
     assert falls["estimate"] == pytest.approx(-0.05, abs=0.004) and falls["label"] == "supported"
     grows = rows[("pearl", "shift per doubling of K")]
     assert grows["estimate"] == pytest.approx(0.5) and grows["label"] == "supported"
-    assert rows[("pearl", "shift against adaptation (Spearman)")]["estimate"] < -0.9
-    assert rows[("pearl", "shift against adaptation (Spearman)")]["label"] == "supported"
+    assert rows[("pearl", "shift against adaptation (Spearman, runs of every K)")]["estimate"] < -0.9
+    assert rows[("pearl", "shift against adaptation (Spearman, runs of every K)")]["label"] == "supported"
     flat = rows[("varibad", "adaptation per doubling of K")]
     assert flat["estimate"] == pytest.approx(0, abs=1e-9) and flat["label"] == "supported"
     assert rows[("varibad", "shift per doubling of K")]["label"] == "supported"

@@ -97,7 +97,7 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
 def test_shift_is_measured_against_the_spread_between_tasks_and_mmd_grows_with_the_shift():
     """shift_statistics: ||mu_train - mu_test|| per task over the spread between the tasks' training-style
     means, and over sqrt(mean var_train); the unbiased MMD^2 is near 0 for two sets of means from one
-    distribution and large for sets three spreads apart."""
+    distribution, exactly 0 for no shift, and large for sets three spreads apart."""
     train_mu = np.zeros((20, 5))
     train_mu[:, 0] = np.tile([1.0, -1.0], 10)  # centre 0, every task 1 from it: a spread of 1
     train_var = np.full((20, 5), 4.0)
@@ -109,6 +109,7 @@ def test_shift_is_measured_against_the_spread_between_tasks_and_mmd_grows_with_t
     same = pearl.shift_statistics(train_mu, train_var, rng.standard_normal((20, 5)), train_var)["shift_mmd"]
     apart = pearl.shift_statistics(train_mu, train_var, rng.standard_normal((20, 5)) + 3.0, train_var)["shift_mmd"]
     assert abs(same) < 0.05 and apart > 0.5
+    assert pearl.shift_statistics(train_mu, train_var, train_mu, train_var)["shift_mmd"] == pytest.approx(0, abs=1e-12)
     assert pearl.shift_statistics(train_mu[:2] * 0, train_var[:2], train_mu[:2] * 0, train_var[:2])["shift_mmd"] == 0
 
 
