@@ -378,16 +378,18 @@ def representation_shift(agent, buffer, args, purpose):
     """The paper's proposed mechanism, measured: do the task latents the encoder was trained on differ from
     those it infers at test time? For each train task in SHIFT_TASKS, q(z | c) from training-style context
     (--context-size transitions drawn from the task's memory window, as the losses draw them) against
-    q(z | c) from test-time context (all transitions of the first adaptation episodes, as many episodes as
-    one collection round gives the context, all used as at test: on the MuJoCo envs more transitions than
-    --context-size, which narrows the product of Gaussians while its mean stays a precision-weighted
-    average; `--encoder gru` also reads a longer sequence). Own seeds: it never draws from the training RNG."""
+    q(z | c) from test-time context: all transitions of the first adaptation episodes, as many as one
+    collection round gives the context (at most --eval-episodes), used whole as the test uses them. On the
+    MuJoCo envs that is more transitions than --context-size, which narrows the product of Gaussians while
+    its mean stays a precision-weighted average (`--encoder gru` also reads a longer sequence). Own seeds:
+    it never draws from the training RNG."""
     shift_envs = make_shift_envs(args.env, args.seed, purpose)
     rng = np.random.default_rng(derive_seed(args.seed, purpose, stream="shift-agent"))
     generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream="shift-agent"))
     contexts = [buffer.sample_context(task, args.context_size, rng) for task in SHIFT_TASKS]
     train_mu, train_var = agent.encoder(stack_contexts(contexts, args.device))
-    test = adaptation_test(agent, shift_envs, 1, args.prior_episodes + args.posterior_episodes, args.device, generator)
+    episodes = min(args.prior_episodes + args.posterior_episodes, args.eval_episodes)  # no more than a test has
+    test = adaptation_test(agent, shift_envs, 1, episodes, args.device, generator)
     return shift_statistics(train_mu.cpu().numpy(), train_var.cpu().numpy(), test["latents"][:, 0],
                             test["latent_variances"][:, 0])
 
