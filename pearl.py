@@ -150,12 +150,12 @@ class Actor(nn.Module):
         super().__init__()
         self.net = mlp(in_dim, widths, 2 * act_dim)
 
-    def forward(self, x, deterministic=False):
+    def forward(self, x, deterministic=False, generator=None):
         mean, log_std = self.net(x).chunk(2, dim=-1)
         if deterministic:
             return torch.tanh(mean), None
         std = log_std.clamp(-20, 2).exp()
-        u = mean + std * torch.randn_like(mean)
+        u = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)  # tests: their own generator
         action = torch.tanh(u)
         # log N(u; mean, std) minus the tanh change of variables (SAC appendix C)
         log_prob = (-0.5 * ((u - mean) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
@@ -268,13 +268,14 @@ def sac_update(agent, optimizers, buffer, args, rng, target_entropy, train_tasks
 
 # ----------------------------------------------------------------------------- data collection
 @torch.no_grad()
-def run_episode(agent, envs, z, deterministic, device):
-    """One episode in every env in lockstep, z fixed per env; arrays [n_envs, H, ...]."""
+def run_episode(agent, envs, z, deterministic, device, generator=None):
+    """One episode in every env in lockstep, z fixed per env; arrays [n_envs, H, ...]. Sampled actions draw
+    from `generator` (None: the training RNG)."""
     obs = np.stack([env.reset()[0] for env in envs])
     steps = {}
     for _ in range(envs[0].max_episode_steps):
         actor_in = torch.cat([torch.as_tensor(obs, device=device), z], -1)
-        action = agent.actor(actor_in, deterministic)[0].cpu().numpy()
+        action = agent.actor(actor_in, deterministic, generator)[0].cpu().numpy()
         results = [env.step(a) for env, a in zip(envs, action)]
         next_obs = np.stack([r[0] for r in results])
         infos = [r[4] for r in results]
@@ -349,16 +350,18 @@ def collect(agent, envs, tasks, buffer, phases, args, rng):
 
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
-def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, oracle_latents=None):
+def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, oracle_latents=None,
+                    sample_actions=False):
     """Meta-test: episode 1 with z ~ prior, then z ~ posterior of all transitions so far (with --oracle,
-    `oracle_latents`: the true task parameters in every episode, stored as the latents).
+    `oracle_latents`: the true task parameters in every episode, stored as the latents). Actions are the
+    policy's mean (oyster's test), or with `sample_actions` (--sample-test-actions) drawn from it.
 
     `test_envs` holds tasks x runs envs (task-major, envs.make_test_envs); all runs are batched."""
     mu, var = prior(len(test_envs), agent.encoder.latent_dim, device)
     context, episodes = [], []
     for _ in range(num_episodes):
         z = sample_z(mu, var, generator) if oracle_latents is None else oracle_latents
-        episode = run_episode(agent, test_envs, z, deterministic=True, device=device)
+        episode = run_episode(agent, test_envs, z, not sample_actions, device, generator)
         context.append(context_tensor(episode, device))
         mu, var = agent.encoder(torch.cat(context, dim=1))
         episodes.append(dict(test_envs[0].episode_metrics(episode), returns=episode["reward"].sum(1),
@@ -389,7 +392,8 @@ def representation_shift(agent, buffer, args, purpose):
     contexts = [buffer.sample_context(task, args.context_size, rng) for task in SHIFT_TASKS]
     train_mu, train_var = agent.encoder(stack_contexts(contexts, args.device))
     episodes = min(args.prior_episodes + args.posterior_episodes, args.eval_episodes)  # no more than a test has
-    test = adaptation_test(agent, shift_envs, 1, episodes, args.device, generator)
+    test = adaptation_test(agent, shift_envs, 1, episodes, args.device, generator,
+                           sample_actions=args.sample_test_actions)
     return shift_statistics(train_mu.cpu().numpy(), train_var.cpu().numpy(), test["latents"][:, 0],
                             test["latent_variances"][:, 0])
 
@@ -400,7 +404,8 @@ def evaluate(agent, args, purpose, runs, buffer=None):
     test_envs = make_test_envs(args.env, args.seed, purpose, runs)
     generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream="agent"))
     oracle_latents = oracle_z([env.task for env in test_envs], args) if args.oracle else None
-    result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device, generator, oracle_latents)
+    result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device, generator, oracle_latents,
+                             args.sample_test_actions)
     result["tasks"] = test_envs[0].test_tasks
     if buffer is not None and not args.oracle:
         result.update(representation_shift(agent, buffer, args, purpose))
@@ -482,7 +487,7 @@ def check_args(p, args):
 # not part of the algorithm: argument types, run folders, files written atomically, checkpoints and
 # resume, Ctrl-C / SIGTERM, the progress log and --eval-only. A first reading can stop here.
 RESUME_FLAGS = ("resume", "threads", "device", "iterations")  # what --resume takes from the command line
-EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads", "out")  # and --eval-only
+EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads", "out", "sample_test_actions")  # and --eval-only
 
 
 def int_in(low, high):
@@ -558,6 +563,8 @@ def add_evaluation_flags(p):
     p.add_argument("--eval-episodes", type=int_in(1, 100), default=5, help="episodes per test run")
     p.add_argument("--final-runs", type=int_in(1, 200), help="runs per test task in the final test (default 10, "
                    "paper 40; with --eval-only the checkpoint's)")
+    p.add_argument("--sample-test-actions", action="store_true", help="the tests act on actions sampled from the "
+                   "policy, not on its mean (oyster's and BOReL's tests: the mean); with --eval-only, a test so")
 
 
 def finish_parsing(p, argv):
@@ -589,7 +596,7 @@ def finish_parsing(p, argv):
 
 
 # Flags added after the first checkpointed runs: a config from before lacks them, and its run had their default.
-ADDED_LATER = ("critic_lr", "hidden_layers")
+ADDED_LATER = ("critic_lr", "hidden_layers", "sample_test_actions")
 
 
 def checked_config(p, config, source):
@@ -643,6 +650,7 @@ def recorded_run(p, args):
     saved.threads, saved.device = args.threads, args.device
     if args.eval_only:
         saved.eval_only, saved.out, saved.final_runs = args.eval_only, args.out, args.final_runs or saved.final_runs
+        saved.sample_test_actions = args.sample_test_actions or saved.sample_test_actions
         return saved, checkpoint
     done = checkpoint["loop"].get("iteration") if isinstance(checkpoint["loop"], dict) else None
     if not isinstance(done, int):

@@ -162,12 +162,12 @@ class Actor(nn.Module):
         super().__init__()
         self.net = mlp(in_dim, widths, 2 * act_dim)
 
-    def forward(self, x, deterministic=False):
+    def forward(self, x, deterministic=False, generator=None):
         mean, log_std = self.net(x).chunk(2, dim=-1)
         if deterministic:
             return torch.tanh(mean), None
         std = log_std.clamp(-20, 2).exp()
-        u = mean + std * torch.randn_like(mean)
+        u = mean + std * torch.randn(mean.shape, generator=generator, device=mean.device)  # tests: their own generator
         action = torch.tanh(u)
         # log N(u; mean, std) minus the tanh change of variables (SAC appendix C)
         log_prob = (-0.5 * ((u - mean) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
@@ -307,8 +307,9 @@ def refresh_beliefs(agent, buffer, device):
 
 # ----------------------------------------------------------------------------- data collection
 @torch.no_grad()
-def rollout(agent, envs, num_episodes, device, deterministic=False, random_actions=False):
+def rollout(agent, envs, num_episodes, device, deterministic=False, random_actions=False, generator=None):
     """A BAMDP rollout of `num_episodes` episodes in every env in lockstep; arrays [n_envs, E * H, ...].
+    Sampled actions draw from `generator` (None: the training RNG).
 
     The belief starts at the prior and is carried across the episodes; it is reset only here, when a
     new rollout begins. Each transition stores the belief before and after it (refresh_beliefs later
@@ -323,7 +324,8 @@ def rollout(agent, envs, num_episodes, device, deterministic=False, random_actio
             if random_actions:
                 action = torch.rand(n, envs[0].action_space.shape[0]) * 2 - 1
             else:
-                action = agent.actor(torch.cat([torch.as_tensor(obs, device=device), belief], -1), deterministic)[0]
+                actor_in = torch.cat([torch.as_tensor(obs, device=device), belief], -1)
+                action = agent.actor(actor_in, deterministic, generator)[0]
             action = action.cpu().numpy()
             results = [env.step(a) for env, a in zip(envs, action)]
             next_obs = np.stack([r[0] for r in results])
@@ -357,13 +359,21 @@ def collect(agent, envs, tasks, buffer, num_rollouts, args, random_actions=False
 
 
 # ----------------------------------------------------------------------------- evaluation
+def test_generator(args, purpose, stream):
+    """None (the tests act on the policy's mean), or with --sample-test-actions the tests' own generator."""
+    if not args.sample_test_actions:
+        return None
+    return torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream=stream))
+
+
 @torch.no_grad()
-def adaptation_test(agent, test_envs, runs, num_episodes, device):
+def adaptation_test(agent, test_envs, runs, num_episodes, device, generator=None):
     """Meta-test: one rollout of `num_episodes` episodes from the prior belief, updated
     every step and carried across all episodes. `test_envs` holds tasks x runs envs (task-major,
-    envs.make_test_envs). Actions are deterministic, so it draws no random numbers."""
+    envs.make_test_envs). Actions are the policy's mean (BOReL's test), or with a `generator`
+    (--sample-test-actions) drawn from the policy with it."""
     horizon = test_envs[0].max_episode_steps
-    data = rollout(agent, test_envs, num_episodes, device, deterministic=True)
+    data = rollout(agent, test_envs, num_episodes, device, deterministic=generator is None, generator=generator)
     per_episode = {key: value.reshape(len(test_envs), num_episodes, horizon, *value.shape[2:])
                    for key, value in data.items()}  # [envs, episodes, H, ...]
     result = dict(test_envs[0].episode_metrics(per_episode), returns=per_episode["reward"].sum(2),
@@ -381,15 +391,17 @@ def representation_shift(agent, buffer, args, purpose):
     """The paper's proposed mechanism, measured: do the beliefs the VAE was trained on differ from those it
     forms at test time? For each train task in SHIFT_TASKS, the belief after a stored rollout drawn from the
     task's memory window (training-style, as the VAE draws them) against the belief after as many steps of
-    an adaptation rollout on that task (test-time: deterministic actions from the prior belief). Own seeds:
-    it never draws from the training RNG."""
+    an adaptation rollout on that task (test-time: from the prior belief, actions as the test takes them). Own
+    seeds: it never draws from the training RNG."""
     shift_envs = make_shift_envs(args.env, args.seed, purpose)
     rng = np.random.default_rng(derive_seed(args.seed, purpose, stream="shift-agent"))
     stored = [buffer.sample_trajectories(task, 1, rng) for task in SHIFT_TASKS]
     stored = as_tensors({k: np.concatenate([r[k] for r in stored]) for k in ("action", "reward", "next_obs")},
                         args.device)
     train = agent.encoder(stored["action"], stored["reward"], stored["next_obs"])[:, -1].cpu().numpy()
-    test = rollout(agent, shift_envs, args.episodes_per_task, args.device, deterministic=True)["next_belief"][:, -1]
+    generator = test_generator(args, purpose, "shift-agent")
+    test = rollout(agent, shift_envs, args.episodes_per_task, args.device, deterministic=generator is None,
+                   generator=generator)["next_belief"][:, -1]
     (train_mu, train_logvar), (test_mu, test_logvar) = np.split(train, 2, axis=-1), np.split(test, 2, axis=-1)
     return shift_statistics(train_mu, np.exp(train_logvar), test_mu, np.exp(test_logvar))
 
@@ -398,7 +410,8 @@ def evaluate(agent, args, purpose, runs, buffer=None):
     """The adaptation test on fresh test envs with their own seeds (never the training RNG), and with the
     buffer the representation shift."""
     test_envs = make_test_envs(args.env, args.seed, purpose, runs)
-    result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device)
+    result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device,
+                             test_generator(args, purpose, "agent"))
     result["tasks"] = test_envs[0].test_tasks
     if buffer is not None:
         result.update(representation_shift(agent, buffer, args, purpose))
@@ -476,7 +489,7 @@ def check_args(p, args):
 # not part of the algorithm: argument types, run folders, files written atomically, checkpoints and
 # resume, Ctrl-C / SIGTERM, the progress log and --eval-only. A first reading can stop here.
 RESUME_FLAGS = ("resume", "threads", "device", "iterations")  # what --resume takes from the command line
-EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads", "out")  # and --eval-only
+EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads", "out", "sample_test_actions")  # and --eval-only
 
 
 def int_in(low, high):
@@ -552,6 +565,8 @@ def add_evaluation_flags(p):
     p.add_argument("--eval-episodes", type=int_in(1, 100), default=5, help="episodes per test run")
     p.add_argument("--final-runs", type=int_in(1, 200), help="runs per test task in the final test (default 10, "
                    "paper 40; with --eval-only the checkpoint's)")
+    p.add_argument("--sample-test-actions", action="store_true", help="the tests act on actions sampled from the "
+                   "policy, not on its mean (oyster's and BOReL's tests: the mean); with --eval-only, a test so")
 
 
 def finish_parsing(p, argv):
@@ -583,7 +598,7 @@ def finish_parsing(p, argv):
 
 
 # Flags added after the first checkpointed runs: a config from before lacks them, and its run had their default.
-ADDED_LATER = ("critic_lr", "hidden_layers")
+ADDED_LATER = ("critic_lr", "hidden_layers", "sample_test_actions")
 
 
 def checked_config(p, config, source):
@@ -637,6 +652,7 @@ def recorded_run(p, args):
     saved.threads, saved.device = args.threads, args.device
     if args.eval_only:
         saved.eval_only, saved.out, saved.final_runs = args.eval_only, args.out, args.final_runs or saved.final_runs
+        saved.sample_test_actions = args.sample_test_actions or saved.sample_test_actions
         return saved, checkpoint
     done = checkpoint["loop"].get("iteration") if isinstance(checkpoint["loop"], dict) else None
     if not isinstance(done, int):

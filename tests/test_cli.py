@@ -77,6 +77,29 @@ def test_eval_every_does_not_change_training(algo, tmp_path):
 
 
 @ALGOS
+def test_sampled_test_actions_change_the_test_not_the_training(algo, tmp_path):
+    """--sample-test-actions: the tests draw their actions from the policy with their own generator. The
+    training is that of a mean-action run, the tests differ from its tests, a rerun repeats them exactly,
+    and --eval-only --sample-test-actions on the mean-action run's model.pt gives the same final test."""
+    mean = tiny_run(algo, tmp_path / "mean", "--eval-every", "1")
+    sampled = tiny_run(algo, tmp_path / "sampled", "--eval-every", "1", "--sample-test-actions")
+    again = tiny_run(algo, tmp_path / "again", "--eval-every", "1", "--sample-test-actions")
+    rows = [read_progress(run) for run in (mean, sampled, again)]
+    training = [c for c in rows[0][0] if not c.startswith("eval_") and c not in ("wall_time_s", "cpu_time_s")]
+    evaluation = [c for c in rows[0][0] if c.startswith("eval_")]
+    for row_mean, row_sampled, row_again in zip(*rows):
+        assert {c: row_mean[c] for c in training} == {c: row_sampled[c] for c in training}
+        assert {c: row_sampled[c] for c in evaluation} == {c: row_again[c] for c in evaluation}
+    a, b, c = (np.load(run / "adaptation.npz") for run in (mean, sampled, again))
+    assert not np.array_equal(a["positions"], b["positions"])  # other actions, other paths
+    for key in b.files:
+        np.testing.assert_array_equal(b[key], c[key])
+    retest = algo.main(["--eval-only", str(mean / "model.pt"), "--sample-test-actions"])
+    for key in ("returns", "success", "positions", "latents"):
+        np.testing.assert_array_equal(retest[key], b[key])
+
+
+@ALGOS
 @pytest.mark.parametrize("argv, fragments", [
     (["--seed", "-1"], ["--seed", "must be an integer in [0, 4294967295]"]),
     (["--seed", "18446744073709551616"], ["--seed", "must be an integer in"]),
