@@ -934,7 +934,7 @@ def dial_table(groups):
             "Per seed, the least-squares slope against log2 K, with the t interval over seeds; no effect means "
             "within ±margin per doubling, the margin spread over the dial's doublings. The shift against "
             "adaptation: Spearman's rho over the runs of every K, with its Fisher-z interval (pooled over K, so "
-            "a shared trend along K alone also makes it negative). The labels follow the rule above.")
+            "a shared trend along K alone also makes it negative). The labels follow the rule of verdicts.md.")
     lines = ["", textwrap.fill(rule, 110), "",
              "| env | algo | quantity | claim | per seed | estimate [95% CI] | test | verdict |", "|" + " --- |" * 8]
     names = {"<": "falls", ">": "grows", "=": "no effect", "-": "negative"}
@@ -987,9 +987,19 @@ def write_verdicts(groups, path):
             "to decide: the seeds per cell at which an inconclusive verdict would be decided if the observed "
             "mean and sample std held.")
     text = "\n".join(["<!-- written by analyze.py from the run folders; regenerate, do not edit -->",
-                      *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "", *lines,
-                      *dial_table(groups), ""])
+                      *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "", *lines, ""])
     path.write_text(text, encoding="utf-8")
+    log(f"wrote {path}")
+
+
+def write_dial_verdicts(groups, path):
+    """dial.md: the memory dial's verdicts (RESULTS.md holds a copy); no file without last-K runs."""
+    table = dial_table(groups)
+    if not table:
+        path.unlink(missing_ok=True)  # a file from an earlier store would be stale
+        return
+    path.write_text("\n".join(["<!-- written by analyze.py from the run folders; regenerate, do not edit -->",
+                               *table[1:], ""]), encoding="utf-8")
     log(f"wrote {path}")
 
 
@@ -1185,6 +1195,7 @@ def main(argv=None):
     plot_goal_paths(cells or groups, args.out)
     write_summary(groups, args.out / "summary.md")
     write_verdicts(groups, args.out / "verdicts.md")
+    write_dial_verdicts(groups, args.out / "dial.md")
     return 0
 
 

@@ -609,6 +609,13 @@ def test_the_dial_verdicts_read_slopes_against_k_and_the_rank_correlation_of_shi
     assert rows[("varibad", "shift per doubling of K")]["label"] == "supported"
     table = analyze.dial_table(analyze.group_runs(runs))
     assert sum(line.startswith("| point |") for line in table) == len(rows) == 6
+    analyze.write_dial_verdicts(analyze.group_runs(runs), tmp_path / "dial.md")  # its own file, not verdicts.md
+    analyze.write_verdicts(analyze.group_runs(runs), tmp_path / "verdicts.md")
+    assert (tmp_path / "dial.md").read_text(encoding="utf-8").count("| point |") == 6
+    assert "per doubling of K" not in (tmp_path / "verdicts.md").read_text(encoding="utf-8")
+    short_only = [run for run in runs if run["memory"] in ("short", "long")]
+    analyze.write_dial_verdicts(analyze.group_runs(short_only), tmp_path / "dial.md")
+    assert not (tmp_path / "dial.md").exists()  # no last-K runs, no dial verdicts (and no stale file)
 
 
 def test_a_new_flag_recorded_at_its_resolved_default_pools_with_runs_from_before_it(tmp_path):
