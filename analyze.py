@@ -465,7 +465,7 @@ def plot_memory_dial(groups, out):
         metric = "returns" if env == "cheetah" else "success"
         panels = [(lambda runs: seed_values(runs, env, metric, ALL_EPISODES), f"{METRIC_NAMES[metric]} (episodes 1-5)"),
                   (lambda runs: seed_values(runs, env, metric, (2,)), f"{METRIC_NAMES[metric]} (episode 2)"),
-                  (shift_values, "representation shift (between-task spreads)")]
+                  (shift_values, "shift (between-task spreads)")]
         fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.6), squeeze=False, layout="constrained")
         for ax, (values_of, ylabel) in zip(axes[0], panels):
             for algo in sorted({key[1] for key in cells}):
@@ -856,7 +856,8 @@ DIAL_CLAIMS = {"pearl": {"adaptation": "<", "shift": ">"}, "varibad": {"adaptati
 
 
 def dial_points(groups, env, algo):
-    """{seed: [(log2 K, adaptation, shift or NaN), ...]} of the dial runs of (env, algo) at the defaults."""
+    """{seed: [(log2 K, adaptation, shift or NaN), ...]} of the dial runs of (env, algo) at the defaults, for
+    the seeds with a last-K run (a seed with short and long alone is the paper's comparison, not the dial)."""
     cells = {key: runs for key, runs in groups.items() if key[:2] == (env, algo) and not key[3]
              and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)}
     finite = [memory_rounds(key[2]) for key in cells if memory_rounds(key[2])]
@@ -869,7 +870,8 @@ def dial_points(groups, env, algo):
         adaptation, shift = seed_values(runs, env, metric, ALL_EPISODES), shift_values(runs)
         for seed, value in adaptation.items():
             points[seed].append((x, value, shift.get(seed, np.nan)))
-    return dict(points)
+    dialled = {run["seed"] for key, runs in cells.items() if is_dial(key[2]) for run in runs}
+    return {seed: rows for seed, rows in points.items() if seed in dialled}
 
 
 def slope_interval(points, column):

@@ -596,9 +596,12 @@ def test_the_dial_verdicts_read_slopes_against_k_and_the_rank_correlation_of_shi
                 with np.load(folder / "adaptation.npz") as data:
                     arrays = dict(data)
                 np.savez(folder / "adaptation.npz", shift_distance=np.full(20, shift + 0.01 * seed), **arrays)
+    for memory, success in (("short", 0.1), ("long", 0.9)):  # seed 3: the paper's pair alone, not on the dial
+        make_run(tmp_path, "point", "pearl", memory, 3, success, [1] * 5)
     runs, _ = analyze.load_runs(tmp_path)
     rows = {(row["algo"], row["what"]): row for row in analyze.dial_rows(analyze.group_runs(runs))}
     falls = rows[("pearl", "adaptation per doubling of K")]
+    assert len(falls["values"]) == 3 and "seeds 0,1,2" in falls["test"]
     assert falls["estimate"] == pytest.approx(-0.05, abs=0.004) and falls["label"] == "supported"
     grows = rows[("pearl", "shift per doubling of K")]
     assert grows["estimate"] == pytest.approx(0.5) and grows["label"] == "supported"
