@@ -456,12 +456,14 @@ def plot_memory_dial(groups, out):
     """Adaptation and the representation shift against K, the rounds of a task's history the inference
     network samples (short = 1, last-K = K, long = all), one figure per env with last-K runs at the
     defaults: the main metric over the 5 test episodes and in episode 2, and the final test's mean shift
-    between training-style and test-time latents; mean and 95% t interval over seeds, a line per algorithm."""
+    between training-style and test-time latents; mean and 95% t interval over the seeds with a last-K run
+    (as dial_points counts them), a line per algorithm."""
     for env in sorted({key[0] for key in groups if is_dial(key[2]) and not key[3]}):
         cells = {key: runs for key, runs in groups.items() if key[0] == env and not key[3] and key[2] != "short-all"
                  and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)}
         finite = [memory_rounds(key[2]) for key in cells if memory_rounds(key[2])]
         all_at = 2 * max(finite)  # long ("all") to the right of the largest K
+        dialled = {(key[1], run["seed"]) for key, runs in cells.items() if is_dial(key[2]) for run in runs}
         metric = "returns" if env == "cheetah" else "success"
         panels = [(lambda runs: seed_values(runs, env, metric, ALL_EPISODES), f"{METRIC_NAMES[metric]} (episodes 1-5)"),
                   (lambda runs: seed_values(runs, env, metric, (2,)), f"{METRIC_NAMES[metric]} (episode 2)"),
@@ -473,14 +475,16 @@ def plot_memory_dial(groups, out):
                                  if key[1] == algo), key=lambda point: point[0])
                 xs, means, lows, highs = [], [], [], []
                 for x, key, runs in points:
-                    values = list(values_of(runs).values())
-                    if not values:  # runs from before the shift was measured
+                    values = [value for seed, value in values_of(runs).items() if (algo, seed) in dialled]
+                    if not values:  # runs from before the shift was measured, or seeds not on the dial
                         continue
                     low = high = mean = float(np.mean(values))
                     if len(values) > 1 and np.std(values) > 0:  # scipy's t interval of the mean
                         interval = stats.ttest_1samp(values, 0.0).confidence_interval(CONFIDENCE)
                         low, high = float(interval.low), float(interval.high)
                     xs.append(x), means.append(mean), lows.append(low), highs.append(high)
+                if not xs:  # no seed of this algorithm on the dial yet
+                    continue
                 ax.plot(xs, means, marker="o", color=ALGO_COLOURS.get(algo, "tab:gray"), label=algo)
                 ax.fill_between(xs, lows, highs, color=ALGO_COLOURS.get(algo, "tab:gray"), alpha=0.15, linewidth=0)
             ticks = sorted(set(finite)) + [all_at]

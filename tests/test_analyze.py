@@ -567,6 +567,8 @@ def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, mo
                 with np.load(folder / "adaptation.npz") as data:
                     arrays = dict(data)
                 np.savez(folder / "adaptation.npz", shift_distance=np.full(20, k + 0.1 * seed), **arrays)
+    for memory in ("short", "long"):  # seed 2 is not on the dial: its short and long runs stay off the figure
+        make_run(tmp_path / "runs", "point", "pearl", memory, 2, 0.95, [1] * 5)
     drawn = {}
     real_save = analyze.save
     monkeypatch.setattr(analyze, "save", lambda fig, path: drawn.setdefault(path.name, fig) and real_save(fig, path))
