@@ -133,6 +133,12 @@ def dial_position(memory):
     return (1, 0, memory) if kept is None else (0, kept, memory)
 
 
+def dial_seeds(cells):
+    """{(algo, seed)} with a last-K run among `cells`: only these seeds are on the dial (a seed with short and
+    long alone is the paper's comparison, not the dial)."""
+    return {(key[1], run["seed"]) for key, runs in cells.items() if is_dial(key[2]) for run in runs}
+
+
 def is_dial(memory):
     return memory.startswith("last-")
 
@@ -463,7 +469,7 @@ def plot_memory_dial(groups, out):
                  and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)}
         finite = [memory_rounds(key[2]) for key in cells if memory_rounds(key[2])]
         all_at = 2 * max(finite)  # long ("all") to the right of the largest K
-        dialled = {(key[1], run["seed"]) for key, runs in cells.items() if is_dial(key[2]) for run in runs}
+        dialled = dial_seeds(cells)
         metric = "returns" if env == "cheetah" else "success"
         panels = [(lambda runs: seed_values(runs, env, metric, ALL_EPISODES), f"{METRIC_NAMES[metric]} (episodes 1-5)"),
                   (lambda runs: seed_values(runs, env, metric, (2,)), f"{METRIC_NAMES[metric]} (episode 2)"),
@@ -874,8 +880,8 @@ def dial_points(groups, env, algo):
         adaptation, shift = seed_values(runs, env, metric, ALL_EPISODES), shift_values(runs)
         for seed, value in adaptation.items():
             points[seed].append((x, value, shift.get(seed, np.nan)))
-    dialled = {run["seed"] for key, runs in cells.items() if is_dial(key[2]) for run in runs}
-    return {seed: rows for seed, rows in points.items() if seed in dialled}
+    dialled = dial_seeds(cells)
+    return {seed: rows for seed, rows in points.items() if (algo, seed) in dialled}
 
 
 def slope_interval(points, column):

@@ -564,7 +564,7 @@ def add_evaluation_flags(p):
     p.add_argument("--final-runs", type=int_in(1, 200), help="runs per test task in the final test (default 10, "
                    "paper 40; with --eval-only the checkpoint's)")
     p.add_argument("--sample-test-actions", action="store_true", help="the tests act on actions sampled from the "
-                   "policy, not on its mean (oyster's and BOReL's tests: the mean); with --eval-only, a test so")
+                   "policy, not on its mean (oyster's and BOReL's tests: the mean); with --eval-only, so does the retest")
 
 
 def finish_parsing(p, argv):
