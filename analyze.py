@@ -276,12 +276,21 @@ def flag_defaults(algo, env):
     return vars(args)
 
 
+def recorded_setting(run, key, defaults):
+    """A run's value of config key `key`. A config from before a flag existed lacks it: the run had the value
+    its script records for that time (ADDED_LATER), else the flag's default (`defaults`, resolved today)."""
+    if key in run["config"]:
+        return run["config"][key]
+    before_flag = importlib.import_module(run["algo"]).ADDED_LATER.get(key)
+    return defaults.get(key) if before_flag is None else before_flag
+
+
 def group_runs(runs):
     """{(env, algo, memory, setting): runs sorted by seed}. Runs of one env and algo that differ in a config
     value (bookkeeping and the seed aside) are in different groups; `setting` names the values in which a
-    group departs from the most common one among those runs (on a tie, the flag's default), e.g.
+    group departs from the flag's default (where no run holds it: from the value most runs hold), e.g.
     "stale_beliefs=True" ("" for none).
-    A key that an older run's config lacks holds its flag's default there: the run behaved so."""
+    A key that an older run's config lacks holds the value that run had (recorded_setting)."""
     families = defaultdict(list)
     for run in runs:
         families[(run["env"], run["algo"])].append(run)
@@ -291,14 +300,14 @@ def group_runs(runs):
         defaults = flag_defaults(algo, env)
 
         def value(run, key):
-            return json.dumps(run["config"][key] if key in run["config"] else defaults.get(key))
+            return json.dumps(recorded_setting(run, key, defaults))
         values = {key: Counter(value(run, key) for run in members).most_common() for key in keys}
-        common = {}  # the value held by the most runs; on a tie, the flag's default if it is among the tied
+        common = {}  # the flag's default where a run holds it, else the value held by the most runs
         for key, counts in values.items():
             tied = [value for value, count in counts if count == counts[0][1]]
             default = json.dumps(defaults.get(key))
-            if len(tied) == 1 or default in tied:
-                common[key] = tied[0] if len(tied) == 1 else default
+            if default in dict(counts) or len(tied) == 1:
+                common[key] = default if default in dict(counts) else tied[0]
         for run in members:
             setting = " ".join(f"{key}={json.loads(value(run, key))}" for key in keys
                                if len(values[key]) > 1 and value(run, key) != common.get(key))
@@ -1049,9 +1058,9 @@ def resolved_config(parser, algo, env, memory, extra):
 
 def run_matches(run, expected, defaults):
     """A run counts for a plan cell when every setting it recorded equals what the cell's command resolves to
-    today. A setting that an older run's config lacks (a flag added since) counts as that flag's default,
-    the behaviour the run had: it matches a cell that keeps the default, not one that sets the new flag."""
-    return all(run["config"].get(key, defaults.get(key)) == value for key, value in expected.items())
+    today. A setting that an older run's config lacks (a flag added since) counts as the value the run had
+    (recorded_setting): it matches a cell that keeps that value, not one that sets the new flag."""
+    return all(recorded_setting(run, key, defaults) == value for key, value in expected.items())
 
 
 # Flags that plan sets itself: after "--" they would send a cell's run elsewhere or train another cell.

@@ -44,14 +44,19 @@ ENV_DEFAULTS = {
     # point: oyster's sparse-point-robot.json SAC setting (discount 0.9, reward scale 100, kl_lambda 1);
     # the README's tuning section has the runs that chose it.
     "point": dict(iterations=150, gamma=0.9, reward_scale=100.0, alpha=1.0, kl_lambda=1.0,
-                  rl_updates_per_iter=300, tasks_per_iter=5, eval_every=10, checkpoint_every=100),
+                  rl_updates_per_iter=300, tasks_per_iter=5,
+                  eval_every=10, checkpoint_every=100, sample_test_actions=False),
     "point-dense": dict(iterations=300, gamma=0.99, reward_scale=10.0, alpha=1.0, kl_lambda=0.1,
-                        rl_updates_per_iter=300, tasks_per_iter=5, eval_every=10, checkpoint_every=100),
+                        rl_updates_per_iter=300, tasks_per_iter=5,
+                        eval_every=10, checkpoint_every=100, sample_test_actions=False),
     "cheetah": dict(iterations=200, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
-                    rl_updates_per_iter=500, tasks_per_iter=5, eval_every=10, checkpoint_every=60),
-    # ant: the cheetah's setting for about 60 CPU-minutes (README, "The ant")
+                    rl_updates_per_iter=500, tasks_per_iter=5,
+                    eval_every=10, checkpoint_every=60, sample_test_actions=False),
+    # ant: the cheetah's setting for about 60 CPU-minutes (README, "The ant"); the tests sample the actions, as
+    # the policy's mean action stands still after ~50 steps (RESULTS.md, "Ant-Semi-Circle")
     "ant": dict(iterations=300, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
-                rl_updates_per_iter=500, tasks_per_iter=5, eval_every=25, checkpoint_every=60),
+                rl_updates_per_iter=500, tasks_per_iter=5,
+                eval_every=25, checkpoint_every=60, sample_test_actions=True),
 }
 
 
@@ -563,8 +568,9 @@ def add_evaluation_flags(p):
     p.add_argument("--eval-episodes", type=int_in(1, 100), default=5, help="episodes per test run")
     p.add_argument("--final-runs", type=int_in(1, 200), help="runs per test task in the final test (default 10, "
                    "paper 40; with --eval-only the checkpoint's)")
-    p.add_argument("--sample-test-actions", action="store_true", help="the tests act on actions sampled from the "
-                   "policy, not on its mean (oyster's and BOReL's tests: the mean); with --eval-only, so does the retest")
+    p.add_argument("--sample-test-actions", action=argparse.BooleanOptionalAction, help="the tests act on actions "
+                   "sampled from the policy, not on its mean (oyster's and BOReL's tests: the mean; per-env default); "
+                   "with --eval-only, so does the retest")
 
 
 def finish_parsing(p, argv):
@@ -595,8 +601,9 @@ def finish_parsing(p, argv):
     return args
 
 
-# Flags added after the first checkpointed runs: a config from before lacks them, and its run had their default.
-ADDED_LATER = ("critic_lr", "hidden_layers", "sample_test_actions")
+# Flags added after the first checkpointed runs: a config from before lacks them. The value its run had
+# (None: the flag's default, resolved by check_args; the ant's test sampled no actions before the flag).
+ADDED_LATER = dict(critic_lr=None, hidden_layers=None, sample_test_actions=False)
 
 
 def checked_config(p, config, source):
@@ -608,6 +615,7 @@ def checked_config(p, config, source):
     if missing:
         p.error(f"{source}: the recorded config lacks {', '.join(missing)}")
     values = {action.dest: config.get(action.dest, action.default) for action in actions}
+    values.update({key: value for key, value in ADDED_LATER.items() if key not in config and value is not None})
     for action in actions:
         value = values[action.dest]
         if value is None and action.default is None:
@@ -650,7 +658,8 @@ def recorded_run(p, args):
     saved.threads, saved.device = args.threads, args.device
     if args.eval_only:
         saved.eval_only, saved.out, saved.final_runs = args.eval_only, args.out, args.final_runs or saved.final_runs
-        saved.sample_test_actions = args.sample_test_actions or saved.sample_test_actions
+        if args.sample_test_actions is not None:
+            saved.sample_test_actions = args.sample_test_actions
         return saved, checkpoint
     done = checkpoint["loop"].get("iteration") if isinstance(checkpoint["loop"], dict) else None
     if not isinstance(done, int):

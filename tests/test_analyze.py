@@ -633,6 +633,17 @@ def test_a_new_flag_recorded_at_its_resolved_default_pools_with_runs_from_before
         ("point", "pearl", "short", ""): [0, 1], ("point", "pearl", "short", "critic_lr=0.001"): [2]}
 
 
+def test_a_run_from_before_a_flag_holds_the_value_it_had_not_todays_default(tmp_path):
+    """The ant's tests sample their actions by default now; a run from before --sample-test-actions tested
+    the mean action, so it is the arm sample_test_actions=False, and a run of today's defaults is the cell."""
+    make_run(tmp_path, "ant", "pearl", "short", 0, 0.4, [1] * 5)  # no sample_test_actions key
+    make_run(tmp_path, "ant", "pearl", "short", 1, 0.4, [1] * 5)
+    make_run(tmp_path, "ant", "pearl", "short", 2, 0.4, [1] * 5, sample_test_actions=True)
+    groups = analyze.group_runs(analyze.load_runs(tmp_path)[0])
+    assert {key: [run["seed"] for run in runs] for key, runs in groups.items()} == {
+        ("ant", "pearl", "short", ""): [2], ("ant", "pearl", "short", "sample_test_actions=False"): [0, 1]}
+
+
 def test_the_per_run_table_shows_the_cpu_time_where_the_run_logged_it(tmp_path):
     folder = make_run(tmp_path, "point", "pearl", "long", 0, 0.5, [1] * 5)
     with open(folder / "progress.csv", newline="") as file:

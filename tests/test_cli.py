@@ -97,6 +97,20 @@ def test_sampled_test_actions_change_the_test_not_the_training(algo, tmp_path):
     retest = algo.main(["--eval-only", str(mean / "model.pt"), "--sample-test-actions"])
     for key in ("returns", "success", "positions", "latents"):
         np.testing.assert_array_equal(retest[key], b[key])
+    retest = algo.main(["--eval-only", str(sampled / "model.pt"), "--no-sample-test-actions"])
+    for key in ("returns", "success", "positions", "latents"):
+        np.testing.assert_array_equal(retest[key], a[key])
+
+
+@ALGOS
+def test_the_ant_tests_sample_actions_and_a_config_from_before_the_flag_keeps_the_mean(algo):
+    """The ant's per-env default is sampled test actions; a recorded config without the key (a run from
+    before the flag, which tested the mean action) resumes and retests as it ran."""
+    parser, args = algo.parse_args(["--env", "ant"])
+    assert args.sample_test_actions is True
+    assert algo.parse_args(["--env", "point"])[1].sample_test_actions is False
+    config = {key: value for key, value in vars(args).items() if key != "sample_test_actions"}
+    assert algo.checked_config(parser, config, "config.json").sample_test_actions is False
 
 
 @ALGOS
