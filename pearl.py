@@ -602,8 +602,9 @@ def finish_parsing(p, argv):
 
 
 # Flags added after the first checkpointed runs: a config from before lacks them. The value its run had
-# (None: the flag's default, resolved by check_args; the ant's test sampled no actions before the flag).
-ADDED_LATER = dict(critic_lr=None, hidden_layers=None, sample_test_actions=False)
+# (None: the flag's default, resolved by check_args; the ant's test sampled no actions before the flag;
+# refresh_every is varibad.py's).
+ADDED_LATER = dict(critic_lr=None, hidden_layers=None, sample_test_actions=False, refresh_every=1)
 
 
 def checked_config(p, config, source):
@@ -615,7 +616,8 @@ def checked_config(p, config, source):
     if missing:
         p.error(f"{source}: the recorded config lacks {', '.join(missing)}")
     values = {action.dest: config.get(action.dest, action.default) for action in actions}
-    values.update({key: value for key, value in ADDED_LATER.items() if key not in config and value is not None})
+    values.update({key: value for key, value in ADDED_LATER.items()
+                   if key in values and key not in config and value is not None})
     for action in actions:
         value = values[action.dest]
         if value is None and action.default is None:

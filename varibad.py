@@ -43,18 +43,18 @@ ENV_DEFAULTS = {
     # point: BOReL's SAC discount 0.9 and entropy weight 0.01 (args_point_robot_sparse.py), chosen on tuning
     # seeds (README, "Tuning runs")
     "point": dict(iterations=200, gamma=0.9, alpha=0.01, autotune=False, rl_updates_per_iter=250,
-                  vae_updates_per_iter=25, tasks_per_iter=5, batch_size=128,
+                  vae_updates_per_iter=25, tasks_per_iter=5, batch_size=128, refresh_every=1,
                   eval_every=10, checkpoint_every=100, sample_test_actions=False),
     "point-dense": dict(iterations=100, gamma=0.99, alpha=0.1, autotune=False, rl_updates_per_iter=250,
-                        vae_updates_per_iter=25, tasks_per_iter=5, batch_size=128,
+                        vae_updates_per_iter=25, tasks_per_iter=5, batch_size=128, refresh_every=1,
                         eval_every=10, checkpoint_every=100, sample_test_actions=False),
     "cheetah": dict(iterations=60, gamma=0.99, alpha=0.2, autotune=False, rl_updates_per_iter=500,
-                    vae_updates_per_iter=25, tasks_per_iter=3, batch_size=128,
+                    vae_updates_per_iter=25, tasks_per_iter=3, batch_size=128, refresh_every=1,
                     eval_every=10, checkpoint_every=40, sample_test_actions=False),
     # ant: about 60 CPU-minutes; a learned alpha and many small SAC batches got furthest (README, "The ant");
     # the tests sample the actions, as the policy's mean action stands still (RESULTS.md, "Ant-Semi-Circle")
     "ant": dict(iterations=280, gamma=0.99, alpha=0.2, autotune=True, rl_updates_per_iter=1000,
-                vae_updates_per_iter=10, tasks_per_iter=3, batch_size=32,
+                vae_updates_per_iter=10, tasks_per_iter=3, batch_size=32, refresh_every=1,
                 eval_every=25, checkpoint_every=50, sample_test_actions=True),
 }
 
@@ -85,6 +85,9 @@ def parse_args(argv=None):
                    help="belief steps t decoded per rollout (0: all)")
     p.add_argument("--stale-beliefs", action="store_true",
                    help="SAC uses the beliefs computed at collection time (BOReL) instead of refreshed ones")
+    p.add_argument("--refresh-every", type=int_in(1, 10**6),
+                   help="iterations between belief refreshes: a refresh re-encodes every stored rollout, so its "
+                        "cost grows with a long memory's history (per-env default)")
     # Data collection and updates, per iteration
     p.add_argument("--episodes-per-task", type=int_in(1, 100), default=2, help="episodes of one BAMDP rollout")
     p.add_argument("--initial-rollouts", type=int_in(1, 1000), default=1,
@@ -456,7 +459,7 @@ def main(argv=None):
                                   for _ in range(args.rl_updates_per_iter)])
             losses.update(mean_losses([vae_update(agent, optimizers["vae"], buffer, args, rng)
                                        for _ in range(args.vae_updates_per_iter)]))
-            if not args.stale_beliefs:
+            if not args.stale_beliefs and (iteration + 1) % args.refresh_every == 0:
                 refresh_beliefs(agent, buffer, args.device)
             loop["updates"] += args.rl_updates_per_iter
             loop["vae_updates"] += args.vae_updates_per_iter
@@ -604,8 +607,9 @@ def finish_parsing(p, argv):
 
 
 # Flags added after the first checkpointed runs: a config from before lacks them. The value its run had
-# (None: the flag's default, resolved by check_args; the ant's test sampled no actions before the flag).
-ADDED_LATER = dict(critic_lr=None, hidden_layers=None, sample_test_actions=False)
+# (None: the flag's default, resolved by check_args; the ant's test sampled no actions before the flag;
+# refresh_every is varibad.py's).
+ADDED_LATER = dict(critic_lr=None, hidden_layers=None, sample_test_actions=False, refresh_every=1)
 
 
 def checked_config(p, config, source):
@@ -617,7 +621,8 @@ def checked_config(p, config, source):
     if missing:
         p.error(f"{source}: the recorded config lacks {', '.join(missing)}")
     values = {action.dest: config.get(action.dest, action.default) for action in actions}
-    values.update({key: value for key, value in ADDED_LATER.items() if key not in config and value is not None})
+    values.update({key: value for key, value in ADDED_LATER.items()
+                   if key in values and key not in config and value is not None})
     for action in actions:
         value = values[action.dest]
         if value is None and action.default is None:

@@ -102,6 +102,18 @@ def test_sampled_test_actions_change_the_test_not_the_training(algo, tmp_path):
         np.testing.assert_array_equal(retest[key], a[key])
 
 
+def test_beliefs_refreshed_less_often_than_the_run_lasts_are_the_stale_ones(tmp_path):
+    """--refresh-every 4 in a 3-iteration run never refreshes: the run is the --stale-beliefs run; with
+    --refresh-every 2 it refreshes once and is neither."""
+    rare, stale, every_2 = (read_progress(tiny_run(varibad, tmp_path / name, *flags)) for name, flags in
+                            [("rare", ["--refresh-every", "4"]), ("stale", ["--stale-beliefs"]),
+                             ("every_2", ["--refresh-every", "2"])])
+    losses = [c for c in rare[0] if c.endswith("_loss")]
+    assert [[row[c] for c in losses] for row in rare] == [[row[c] for c in losses] for row in stale]
+    assert [[row[c] for c in losses] for row in every_2][:2] == [[row[c] for c in losses] for row in stale][:2]
+    assert [row[c] for c in losses for row in every_2[2:]] != [row[c] for c in losses for row in stale[2:]]
+
+
 @ALGOS
 def test_the_ant_tests_sample_actions_and_a_config_from_before_the_flag_keeps_the_mean(algo):
     """The ant's per-env default is sampled test actions; a recorded config without the key (a run from
@@ -109,8 +121,10 @@ def test_the_ant_tests_sample_actions_and_a_config_from_before_the_flag_keeps_th
     parser, args = algo.parse_args(["--env", "ant"])
     assert args.sample_test_actions is True
     assert algo.parse_args(["--env", "point"])[1].sample_test_actions is False
-    config = {key: value for key, value in vars(args).items() if key != "sample_test_actions"}
-    assert algo.checked_config(parser, config, "config.json").sample_test_actions is False
+    config = {key: value for key, value in vars(args).items() if key not in ("sample_test_actions", "refresh_every")}
+    recorded = algo.checked_config(parser, config, "config.json")
+    assert recorded.sample_test_actions is False
+    assert getattr(recorded, "refresh_every", 1) == 1 and (algo is varibad) == hasattr(recorded, "refresh_every")
 
 
 @ALGOS
