@@ -52,9 +52,10 @@ ENV_DEFAULTS = {
     "cheetah": dict(iterations=200, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
                     rl_updates_per_iter=500, tasks_per_iter=5,
                     eval_every=10, checkpoint_every=60, sample_test_actions=False),
-    # ant: the cheetah's setting for about 60 CPU-minutes (README, "The ant"); the tests sample the actions, as
-    # the policy's mean action stands still after ~50 steps (RESULTS.md, "Ant-Semi-Circle")
-    "ant": dict(iterations=300, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
+    # ant: the cheetah's setting, for about 3.9 CPU-hours: twice the time after which a tuning run's episode 2
+    # stayed within 0.5 of its goal; the tests sample the actions, as the policy's mean action stands still
+    # after ~50 steps (RESULTS.md, "Ant-Semi-Circle")
+    "ant": dict(iterations=1300, gamma=0.99, reward_scale=5.0, alpha=1.0, kl_lambda=0.1,
                 rl_updates_per_iter=500, tasks_per_iter=5,
                 eval_every=25, checkpoint_every=60, sample_test_actions=True),
 }
