@@ -51,11 +51,13 @@ ENV_DEFAULTS = {
     "cheetah": dict(iterations=60, gamma=0.99, alpha=0.2, autotune=False, rl_updates_per_iter=500,
                     vae_updates_per_iter=25, tasks_per_iter=3, batch_size=128, refresh_every=1,
                     eval_every=10, checkpoint_every=40, sample_test_actions=False),
-    # ant: about 60 CPU-minutes; a learned alpha and many small SAC batches got furthest (README, "The ant");
-    # the tests sample the actions, as the policy's mean action stands still (RESULTS.md, "Ant-Semi-Circle")
-    "ant": dict(iterations=280, gamma=0.99, alpha=0.2, autotune=True, rl_updates_per_iter=1000,
-                vae_updates_per_iter=10, tasks_per_iter=3, batch_size=32, refresh_every=1,
-                eval_every=25, checkpoint_every=50, sample_test_actions=True),
+    # ant: PEARL's ant SAC (alpha 0.2, its alpha 1 at reward scale 5; 500 updates of 8 x 128 per 4,000 env
+    # steps) for about PEARL's 3.9 CPU-hours (11-12 CPU-s an iteration); beliefs refreshed every 10 iterations,
+    # as re-encoding a long memory's history (4.4 M transitions at the end) costs more than an iteration.
+    # The tests sample the actions: the policy's mean action stands still (RESULTS.md, "Ant-Semi-Circle")
+    "ant": dict(iterations=1100, gamma=0.99, alpha=0.2, autotune=False, rl_updates_per_iter=500,
+                vae_updates_per_iter=10, tasks_per_iter=10, batch_size=128, refresh_every=10,
+                eval_every=25, checkpoint_every=40, sample_test_actions=True),
 }
 
 

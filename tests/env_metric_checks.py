@@ -15,8 +15,8 @@ def check_env_metrics(env, result, rows):
         assert "speed_error" not in result.files and "eval_speed_error_ep1" not in rows[0]
     if env == "ant":  # the distance at the last step, in the npz and in the periodic evaluation's columns
         goals = result["tasks"][:, None, None, :]
-        np.testing.assert_allclose(result["final_distance"],
-                                   np.linalg.norm(result["positions"][..., -1, :] - goals, axis=-1), rtol=1e-6)
+        np.testing.assert_allclose(result["final_distance"],  # float32 positions: about 1e-7 off each
+                                   np.linalg.norm(result["positions"][..., -1, :] - goals, axis=-1), atol=1e-6)
         assert all(math.isfinite(float(row["eval_final_distance_ep5"])) for row in rows)
     else:
         assert "final_distance" not in result.files and "eval_final_distance_ep1" not in rows[0]

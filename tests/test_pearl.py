@@ -158,9 +158,9 @@ def test_bad_arguments_exit_with_usage_error(capsys):
 
 
 def test_per_env_defaults_apply_where_no_flag_is_given():
-    """The ant trains for about 60 CPU-minutes and evaluates less often; a flag overrides any default."""
+    """The ant trains for about 3.9 CPU-hours and evaluates less often; a flag overrides any default."""
     resolved = {env: pearl.parse_args(["--env", env])[1] for env in ("point", "cheetah", "ant")}
-    assert [resolved[env].iterations for env in ("point", "cheetah", "ant")] == [150, 200, 300]
+    assert [resolved[env].iterations for env in ("point", "cheetah", "ant")] == [150, 200, 1300]
     assert [resolved[env].eval_every for env in ("point", "cheetah", "ant")] == [10, 10, 25]
     assert (resolved["point"].gamma, resolved["point"].reward_scale, resolved["ant"].gamma) == (0.9, 100.0, 0.99)
     _, flagged = pearl.parse_args(["--env", "ant", "--eval-every", "5", "--iterations", "7"])

@@ -220,13 +220,14 @@ def test_bad_arguments_exit_with_usage_error(capsys):
 
 
 def test_per_env_defaults_apply_where_no_flag_is_given():
-    """The ant learns alpha and takes many small SAC batches; the other envs keep a fixed alpha."""
+    """The ant collects 10 tasks an iteration and refreshes its beliefs every 10 iterations; a flag
+    overrides any default."""
     resolved = {env: varibad.parse_args(["--env", env])[1] for env in ("point", "cheetah", "ant")}
-    assert [resolved[env].autotune for env in ("point", "cheetah", "ant")] == [False, False, True]
-    assert (resolved["point"].batch_size, resolved["ant"].batch_size) == (128, 32)
-    assert (resolved["point"].eval_every, resolved["ant"].iterations) == (10, 280)
-    _, flagged = varibad.parse_args(["--env", "ant", "--no-autotune", "--batch-size", "64"])
-    assert (flagged.autotune, flagged.batch_size) == (False, 64)
+    assert [resolved[env].tasks_per_iter for env in ("point", "cheetah", "ant")] == [5, 3, 10]
+    assert [resolved[env].refresh_every for env in ("point", "cheetah", "ant")] == [1, 1, 10]
+    assert (resolved["point"].eval_every, resolved["ant"].iterations) == (10, 1100)
+    _, flagged = varibad.parse_args(["--env", "ant", "--autotune", "--batch-size", "64"])
+    assert (flagged.autotune, flagged.batch_size) == (True, 64)
     _, flagged = varibad.parse_args(["--env", "point", "--autotune"])
     assert flagged.autotune is True
 
