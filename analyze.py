@@ -306,8 +306,10 @@ def group_runs(runs):
         for key, counts in values.items():
             tied = [value for value, count in counts if count == counts[0][1]]
             default = json.dumps(defaults.get(key))
-            if default in dict(counts) or len(tied) == 1:
-                common[key] = default if default in dict(counts) else tied[0]
+            if default in dict(counts):
+                common[key] = default
+            elif len(tied) == 1:
+                common[key] = tied[0]
         for run in members:
             setting = " ".join(f"{key}={json.loads(value(run, key))}" for key in keys
                                if len(values[key]) > 1 and value(run, key) != common.get(key))
