@@ -751,38 +751,50 @@ ALL_EPISODES, AFTER_THE_FIRST = (1, 2, 3, 4, 5), (2, 3, 4, 5)
 # 5 rollouts per task and iteration and its stale beliefs for VariBAD.
 POSTERIOR_ARM, FIVE_ROLLOUTS = "posterior_episodes=15 rl_episodes=0", "initial_rollouts=5 rollouts_per_task=5"
 STALE = "stale_beliefs=True"
+# The ant's CPU-hour study: the ant settings of the time before its defaults grew to a budget at which the
+# ant walks to its goals (RESULTS.md, "Ant-Semi-Circle"); its verdicts stay, under this name.
+ANT_HOUR_PEARL = "iterations=300 sample_test_actions=False"
+ANT_HOUR_VARIBAD = ("autotune=True batch_size=32 iterations=280 refresh_every=1 rl_updates_per_iter=1000 "
+                    "sample_test_actions=False tasks_per_iter=3")
+ARM_NAMES = {ANT_HOUR_PEARL: "CPU-hour study", ANT_HOUR_VARIBAD: "CPU-hour study"}
 # (finding, env, metric, episodes, cell a, cell b, claim): a cell is (algo, memory, setting as named by
 # group_runs, "" for the defaults); claim ">" = a is better than b, "=" = no effect.
 FINDINGS = [
     ("1. PEARL and VariBAD reach similar returns; VariBAD is far ahead on the point robot (Fig. 4)", [
         ("point", "success", ALL_EPISODES, ("varibad", "long", ""), ("pearl", "long", ""), ">"),
         ("cheetah", "returns", ALL_EPISODES, ("varibad", "long", ""), ("pearl", "long", ""), "="),
-        ("ant", "final_distance", (2,), ("varibad", "long", ""), ("pearl", "long", ""), "=")]),
+        ("ant", "final_distance", (2,), ("varibad", "long", ""), ("pearl", "long", ""), "="),
+        ("ant", "final_distance", (2,), ("varibad", "long", ANT_HOUR_VARIBAD), ("pearl", "long", ANT_HOUR_PEARL), "=")]),
     ("2. PEARL is sensitive to memory: short memory beats long (Fig. 5, 8-9)", [
         ("point", "success", ALL_EPISODES, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
         ("point", "success", ALL_EPISODES, ("pearl", "short-all", ""), ("pearl", "long", ""), ">"),
         ("point", "success", ALL_EPISODES, ("pearl", "short", POSTERIOR_ARM), ("pearl", "long", POSTERIOR_ARM), ">"),
         ("cheetah", "returns", ALL_EPISODES, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
-        ("ant", "final_distance", (2,), ("pearl", "short", ""), ("pearl", "long", ""), ">")]),
+        ("ant", "final_distance", (2,), ("pearl", "short", ""), ("pearl", "long", ""), ">"),
+        ("ant", "final_distance", (2,), ("pearl", "short", ANT_HOUR_PEARL), ("pearl", "long", ANT_HOUR_PEARL), ">")]),
     ("3. VariBAD is robust to memory (Fig. 5, 8, 10)", [
         ("point", "success", ALL_EPISODES, ("varibad", "short", ""), ("varibad", "long", ""), "="),
         ("point", "success", ALL_EPISODES, ("varibad", "short-all", ""), ("varibad", "long", ""), "="),
         ("point", "success", ALL_EPISODES, ("varibad", "short", FIVE_ROLLOUTS), ("varibad", "long", FIVE_ROLLOUTS), "="),
         ("point", "success", ALL_EPISODES, ("varibad", "short", STALE), ("varibad", "long", STALE), "="),
         ("cheetah", "returns", ALL_EPISODES, ("varibad", "short", ""), ("varibad", "long", ""), "="),
-        ("ant", "final_distance", (2,), ("varibad", "short", ""), ("varibad", "long", ""), "=")]),
+        ("ant", "final_distance", (2,), ("varibad", "short", ""), ("varibad", "long", ""), "="),
+        ("ant", "final_distance", (2,), ("varibad", "short", ANT_HOUR_VARIBAD), ("varibad", "long", ANT_HOUR_VARIBAD), "=")]),
     ("4. VariBAD adapts from the first episode, PEARL's first episode explores (Fig. 8)", [
         ("point", "success", (1,), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
         ("cheetah", "returns", (1,), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
-        ("ant", "final_distance", (1,), ("varibad", "long", ""), ("pearl", "long", ""), ">")]),
+        ("ant", "final_distance", (1,), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
+        ("ant", "final_distance", (1,), ("varibad", "long", ANT_HOUR_VARIBAD), ("pearl", "long", ANT_HOUR_PEARL), ">")]),
     ("5. Long memory keeps PEARL from adapting in navigation: short reaches the goal after episode 1 (Fig. 9)", [
         ("point", "success", AFTER_THE_FIRST, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
         ("point", "success", AFTER_THE_FIRST, ("pearl", "short", POSTERIOR_ARM), ("pearl", "long", POSTERIOR_ARM), ">"),
-        ("ant", "success", AFTER_THE_FIRST, ("pearl", "short", ""), ("pearl", "long", ""), ">")]),
+        ("ant", "success", AFTER_THE_FIRST, ("pearl", "short", ""), ("pearl", "long", ""), ">"),
+        ("ant", "success", AFTER_THE_FIRST, ("pearl", "short", ANT_HOUR_PEARL), ("pearl", "long", ANT_HOUR_PEARL), ">")]),
     ("6. t-SNE: VariBAD's latents order the tasks better than PEARL's (Fig. 6-7)", [
         ("point", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
         ("cheetah", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
-        ("ant", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">")]),
+        ("ant", "latent_order", (), ("varibad", "long", ""), ("pearl", "long", ""), ">"),
+        ("ant", "latent_order", (), ("varibad", "long", ANT_HOUR_VARIBAD), ("pearl", "long", ANT_HOUR_PEARL), ">")]),
     ("7. VariBAD with short memory explores better on the point robot (Fig. 8)", [
         ("point", "success", (1,), ("varibad", "short", ""), ("varibad", "long", ""), ">"),
         ("point", "success", (1,), ("varibad", "short", FIVE_ROLLOUTS), ("varibad", "long", FIVE_ROLLOUTS), ">")]),
@@ -971,13 +983,18 @@ def dial_table(groups):
 
 
 def compared_cells(cell_a, cell_b):
-    """ "pearl short − long (setting)" when the cells differ in memory only, else both cells in full."""
+    """ "pearl short − long (setting)" when the cells differ in memory only, "varibad long − pearl long
+    (setting)" when in algorithm and memory only, else both cells in full; a named arm goes by its name."""
     def cell(algo, memory, setting):
         return f"{algo} {memory}" + (f" ({setting})" if setting else "")
     (algo_a, memory_a, setting_a), (algo_b, memory_b, setting_b) = cell_a, cell_b
-    if (algo_a, setting_a) == (algo_b, setting_b):
-        return f"{algo_a} {memory_a} − {memory_b}" + (f" ({setting_a})" if setting_a else "")
-    return f"{cell(*cell_a)} − {cell(*cell_b)}"
+    setting_a, setting_b = ARM_NAMES.get(setting_a, setting_a), ARM_NAMES.get(setting_b, setting_b)
+    in_common = f" ({setting_a})" if setting_a else ""
+    if setting_a != setting_b:
+        return f"{cell(algo_a, memory_a, setting_a)} − {cell(algo_b, memory_b, setting_b)}"
+    if algo_a == algo_b:
+        return f"{algo_a} {memory_a} − {memory_b}{in_common}"
+    return f"{algo_a} {memory_a} − {algo_b} {memory_b}{in_common}"
 
 
 def write_verdicts(groups, path):
