@@ -54,3 +54,16 @@ def test_the_documents_speak_for_themselves():
 def test_the_readme_stays_a_ten_minute_read():
     """250 lines at most: the study's detail lives in RESULTS.md and the store's format in results/README.md."""
     assert len((ROOT / "README.md").read_text(encoding="utf-8").splitlines()) <= 250
+
+
+def test_the_ant_cpu_hour_study_keeps_its_verdicts():
+    """The verdicts name the CPU-hour study's ant runs by the setting group_runs gives them once runs at
+    today's defaults exist; a renamed or retuned flag would silently drop those verdict rows."""
+    runs, _ = analyze.load_runs(ROOT / "results", set(range(5)))
+    groups = analyze.group_runs(runs)
+    for algo, arm, iterations in [("pearl", analyze.ANT_HOUR_PEARL, 300), ("varibad", analyze.ANT_HOUR_VARIBAD, 280)]:
+        at_defaults = groups.get(("ant", algo, "long", ""), []) + groups.get(("ant", algo, "short", ""), [])
+        if all(run["config"]["iterations"] == iterations for run in at_defaults):
+            continue  # no run of today's defaults yet: the CPU-hour runs are still the plain groups
+        for memory in ("long", "short"):
+            assert [run["seed"] for run in groups.get(("ant", algo, memory, arm), [])] == [0, 1, 2], (algo, memory)
