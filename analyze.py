@@ -635,7 +635,8 @@ def plot_behaviour(groups, out, num_tasks=3):
                 draw_paths(ax, paths, tasks[task, :2], adaptation["success"][task, 0], colours)
             ax.grid(alpha=0.3)
         axes[0, -1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1))
-        fig.suptitle(textwrap.fill(f"{env} / {group_label(key)} memory (seed {run['seed']}): test tasks, run 0, "
+        name = group_label(key) + ("" if setting else " memory")  # "pearl / short memory", "pearl / short / arm"
+        fig.suptitle(textwrap.fill(f"{env} / {name} (seed {run['seed']}): test tasks, run 0, "
                                    f"episodes 1-{episodes}", 110), fontsize=10)
         save(fig, out / f"behaviour_{env}_{algo}_{memory}{setting_slug(setting)}.png")
 
