@@ -44,6 +44,7 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt
 import matplotlib.ticker
 import numpy as np
+from PIL import Image  # installed with matplotlib: the figures are saved in 256 colours
 from scipy import stats  # installed with scikit-learn: the t tests and their confidence intervals
 from sklearn.manifold import TSNE
 from threadpoolctl import threadpool_limits  # a scikit-learn dependency
@@ -167,8 +168,12 @@ def arms(groups):
 
 
 def save(fig, path):
-    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    """Save a PNG in 256 colours: line plots look the same and the file is about a third the size (the
+    figures are committed)."""
+    rendered = io.BytesIO()
+    fig.savefig(rendered, format="png", dpi=DPI, bbox_inches="tight")
     plt.close(fig)
+    Image.open(rendered).convert("RGB").quantize(256).save(path, optimize=True)
     log(f"wrote {path}")
 
 
