@@ -487,11 +487,13 @@ def plot_memory_dial(groups, out):
         all_at = 2 * max(finite)  # long ("all") to the right of the largest K
         dialled = dial_seeds(cells)
         metric = "returns" if env == "cheetah" else "success"
-        panels = [(lambda runs: seed_values(runs, env, metric, ALL_EPISODES), f"{METRIC_NAMES[metric]} (episodes 1-5)"),
-                  (lambda runs: seed_values(runs, env, metric, (2,)), f"{METRIC_NAMES[metric]} (episode 2)"),
-                  (shift_values, "shift (between-task spreads)")]
+        value_range = (-0.02, 1.02) if metric == "success" else (None, None)  # success lies in [0, 1], its t interval need not
+        panels = [(lambda runs: seed_values(runs, env, metric, ALL_EPISODES), f"{METRIC_NAMES[metric]} (episodes 1-5)",
+                   value_range),
+                  (lambda runs: seed_values(runs, env, metric, (2,)), f"{METRIC_NAMES[metric]} (episode 2)", value_range),
+                  (shift_values, "shift (between-task spreads)", (0, None))]
         fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.6), squeeze=False, layout="constrained")
-        for ax, (values_of, ylabel) in zip(axes[0], panels):
+        for ax, (values_of, ylabel, (bottom, top)) in zip(axes[0], panels):
             for algo in sorted({key[1] for key in cells}):
                 points = sorted(((memory_rounds(key[2]) or all_at, key, runs) for key, runs in cells.items()
                                  if key[1] == algo), key=lambda point: point[0])
@@ -515,6 +517,7 @@ def plot_memory_dial(groups, out):
             ax.minorticks_off()
             ax.set_xlabel("K: latest collection rounds in the inference window")
             ax.set_ylabel(ylabel)
+            ax.set_ylim(bottom, top)  # the band is cut where the quantity ends: success in [0, 1], shift >= 0
             ax.grid(alpha=0.3)
         axes[0, 0].legend(fontsize=8)
         fig.suptitle(f"{env}: adaptation and representation shift against the memory length (mean and "
