@@ -617,10 +617,11 @@ def draw_velocity(ax, paths, target, error, colours):
 
 
 def setting_slug(setting):
-    """A file-name part for a group's setting: the setting itself when short, else a stable hash of it."""
+    """A file-name part for a group's setting: its arm's name where it has one (ARM_NAMES), else the setting
+    itself when short, else a stable hash of it."""
     if not setting:
         return ""
-    slug = re.sub(r"[^A-Za-z0-9.=-]+", "_", setting)
+    slug = re.sub(r"[^A-Za-z0-9.=-]+", "_", ARM_NAMES.get(setting, setting))
     return "_" + (slug if len(slug) <= 60 else hashlib.sha1(setting.encode()).hexdigest()[:10])
 
 

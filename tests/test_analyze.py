@@ -1,5 +1,6 @@
 """analyze.py on small synthetic run folders with planted numbers."""
 import csv
+import hashlib
 import json
 import os
 import subprocess
@@ -343,6 +344,16 @@ def test_plan_rejects_bad_seeds(capsys):
     with pytest.raises(SystemExit) as exit_info:
         analyze.main(["plan", "--env", "point", "--algo", "pearl", "--memory", "long", "--seeds", "4-1"])
     assert exit_info.value.code == 2 and "seeds must look like" in capsys.readouterr().err
+
+
+def test_figure_file_names_name_an_arm_or_its_setting():
+    """A setting becomes part of a figure's file name: a named arm by its name, a short setting as itself, a
+    long one by a stable hash (the same name in every process)."""
+    assert analyze.setting_slug("") == ""
+    assert analyze.setting_slug(analyze.ANT_HOUR_VARIBAD) == "_CPU-hour_study"
+    assert analyze.setting_slug("stale_beliefs=True") == "_stale_beliefs=True"
+    long_setting = " ".join(f"flag_{i}={i}" for i in range(12))
+    assert analyze.setting_slug(long_setting) == "_" + hashlib.sha1(long_setting.encode()).hexdigest()[:10]
 
 
 def test_groups_are_named_by_their_departure_from_the_most_common_setting(tmp_path, capsys):
