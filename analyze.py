@@ -586,9 +586,10 @@ def plot_tsne(groups, out):
         save(fig, out / f"tsne_{env}_{algo}.png")
 
 
-def draw_paths(ax, paths, goal, success, colours):
+def draw_paths(ax, paths, goal, success, colours, goal_in_title=True):
     """Point robot / ant: the xy path of each episode, the semicircle of goals and the goal disc; the title
-    gives each episode's success and its distance to the goal at the end."""
+    gives each episode's success and its distance to the goal at the end (and the goal's angle, unless the
+    figure's title gives it)."""
     theta = np.linspace(0, np.pi, 100)
     ax.plot(np.cos(theta), np.sin(theta), color="0.6", linestyle=":", label="goal semicircle")
     ax.add_patch(plt.Circle(goal, GOAL_RADIUS, color="tab:green", alpha=0.3, label="goal disc"))
@@ -599,7 +600,8 @@ def draw_paths(ax, paths, goal, success, colours):
     ax.set_xlabel("x"), ax.set_ylabel("y")
     angle = np.degrees(np.arctan2(goal[1], goal[0]))
     distance = np.linalg.norm(paths[:, -1, :2] - goal, axis=-1)
-    ax.set_title(f"goal angle {angle:.0f}°, per ep: success " + " ".join(f"{s:.2g}" for s in success)
+    ax.set_title((f"goal angle {angle:.0f}°, per ep: " if goal_in_title else "per ep: ")
+                 + "success " + " ".join(f"{s:.2g}" for s in success)
                  + "\nfinal distance " + " ".join(f"{d:.2f}" for d in distance), fontsize=8)
 
 
@@ -671,12 +673,14 @@ def plot_goal_paths(groups, out):
                 adaptation = runs[0]["adaptation"]
                 paths = adaptation["positions"][task, 0]
                 colours = plt.cm.plasma(np.linspace(0, 0.85, len(paths)))
-                draw_paths(ax, paths, tasks[task, :2], adaptation["success"][task, 0], colours)
+                draw_paths(ax, paths, tasks[task, :2], adaptation["success"][task, 0], colours, goal_in_title=False)
                 ax.set_title(f"{group_label(key, 45)} (seed {runs[0]['seed']})\n{ax.get_title()}", fontsize=8)
                 ax.grid(alpha=0.3)
         first_row = sum(key[1] == algos[0] for key, _ in members)  # the legend goes right of its last panel
         axes[0, first_row - 1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1))
-        fig.suptitle(f"{env}: the test episodes of one test goal, per algorithm and memory", fontsize=10)
+        angle = np.degrees(np.arctan2(tasks[task, 1], tasks[task, 0]))
+        fig.suptitle(f"{env}: the test episodes of one test goal (goal angle {angle:.0f}°), per algorithm and memory",
+                     fontsize=10)
         save(fig, out / f"paths_{env}.png")
 
 

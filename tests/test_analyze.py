@@ -668,3 +668,21 @@ def test_the_per_run_table_shows_the_cpu_time_where_the_run_logged_it(tmp_path):
     analyze.write_summary(analyze.group_runs(analyze.load_runs(tmp_path)[0]), tmp_path / "summary.md")
     line = [row for row in (tmp_path / "summary.md").read_text(encoding="utf-8").splitlines() if row.startswith("| pearl")]
     assert line[-1].endswith(f" | {3.0 * len(rows):.0f} |")
+
+
+def test_the_paths_figure_names_its_one_goal_once_and_each_panel_its_episodes(tmp_path, monkeypatch):
+    """paths_<env>.png shows one goal in every panel: its angle goes in the figure's title, so the panels'
+    titles (group, success and final distance per episode) stay short enough not to run into each other."""
+    for memory in ("long", "short"):
+        make_run(tmp_path / "runs", "ant", "pearl", memory, 0, success=0.5, returns=[1] * 5)
+    drawn = {}
+    real_save = analyze.save
+    monkeypatch.setattr(analyze, "save", lambda fig, path: drawn.setdefault(path.name, fig) and real_save(fig, path))
+    assert analyze.main([str(tmp_path / "runs"), "--out", str(tmp_path / "figures")]) == 0
+    figure = drawn["paths_ant.png"]
+    middle = np.degrees(np.linspace(0.1, np.pi - 0.1, TASKS))[TASKS // 2]  # the planted median goal
+    assert f"goal angle {middle:.0f}°" in figure.get_suptitle()
+    titles = [ax.get_title() for ax in figure.axes if ax.get_title()]
+    assert len(titles) == 2 and all("goal angle" not in title and "success 0.5 0.5" in title for title in titles)
+    behaviour = drawn["behaviour_ant_pearl_long.png"]  # there each panel is another goal: each names its own
+    assert all("goal angle" in ax.get_title() for ax in behaviour.axes if ax.get_title())
