@@ -21,6 +21,7 @@ TINY = ["--iterations", "2", "--rl-updates-per-iter", "3", "--vae-updates-per-it
         "--encoder-hidden", "16", "--eval-every", "1", "--final-runs", "2", "--threads", "1"]
 OBS_DIM = {"point": 2, "point-dense": 2, "cheetah": 17, "ant": 29}
 HORIZON = {"point": 60, "point-dense": 60, "cheetah": 200, "ant": 200}
+FINAL_RUNS = {"point": 2, "point-dense": 2, "cheetah": 1, "ant": 1}
 
 
 def read_progress(run_dir):
@@ -30,9 +31,11 @@ def read_progress(run_dir):
 
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory):
-    """One tiny run per env (shared by the tests below)."""
+    """One tiny run per env (shared by the tests below); the MuJoCo envs' final test has one run per task,
+    their 200-step episodes being most of the suite's time."""
     out = tmp_path_factory.mktemp("runs")
-    return {env: varibad.main(TINY + ["--env", env, "--out", str(out)]) for env in ENV_NAMES}
+    return {env: varibad.main(TINY + ["--env", env, "--final-runs", str(FINAL_RUNS[env]), "--out", str(out)])
+            for env in ENV_NAMES}
 
 
 def small_agent(obs_dim=2, act_dim=2):
@@ -155,7 +158,7 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert int(rows[-1]["env_steps"]) == (num_train + 2 * 10) * 2 * HORIZON[env]
 
     result = np.load(run_dir / "adaptation.npz")
-    tasks, runs, episodes, latent = 20, 2, 5, 5
+    tasks, runs, episodes, latent = 20, FINAL_RUNS[env], 5, 5
     assert result["returns"].shape == (tasks, runs, episodes)
     assert result["success"].shape == (tasks, runs, episodes)
     assert result["latents"].shape == result["latent_variances"].shape == (tasks, runs, latent)
