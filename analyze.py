@@ -658,7 +658,8 @@ def plot_goal_paths(groups, out):
     for env in sorted({key[0] for key in groups} - {"cheetah"}):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
         tasks = members[0][1][0]["adaptation"]["tasks"]
-        task = np.argsort(task_parameter(tasks, env)[0])[len(tasks) // 2]
+        angles = task_parameter(tasks, env)[0]
+        task = np.argsort(angles)[len(tasks) // 2]
         algos = sorted({key[1] for key, _ in members})
         columns = max(sum(key[1] == algo for key, _ in members) for algo in algos)
         fig, axes = plt.subplots(len(algos), columns, figsize=(3 * columns, 3.3 * len(algos)), squeeze=False,
@@ -678,9 +679,8 @@ def plot_goal_paths(groups, out):
                 ax.grid(alpha=0.3)
         first_row = sum(key[1] == algos[0] for key, _ in members)  # the legend goes right of its last panel
         axes[0, first_row - 1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1))
-        angle = np.degrees(np.arctan2(tasks[task, 1], tasks[task, 0]))
-        fig.suptitle(f"{env}: the test episodes of one test goal (goal angle {angle:.0f}°), per algorithm and memory",
-                     fontsize=10)
+        fig.suptitle(f"{env}: the test episodes of one test goal (goal angle {angles[task]:.0f}°), per algorithm "
+                     "and memory", fontsize=10)
         save(fig, out / f"paths_{env}.png")
 
 

@@ -81,10 +81,11 @@ def test_sampled_test_actions_change_the_test_not_the_training(algo, tmp_path):
     """--sample-test-actions: the tests draw their actions from the policy with their own generator. The
     training is that of a mean-action run, the tests differ from its tests, a rerun repeats them exactly,
     and --eval-only --sample-test-actions on the mean-action run's model.pt gives the same final test."""
-    mean = tiny_run(algo, tmp_path / "mean", "--eval-every", "1")
-    sampled = tiny_run(algo, tmp_path / "sampled", "--eval-every", "1", "--sample-test-actions")
-    again = tiny_run(algo, tmp_path / "again", "--eval-every", "1", "--sample-test-actions")
+    mean = tiny_run(algo, tmp_path / "mean", "--eval-every", "2")  # periodic tests after iterations 2 and 3
+    sampled = tiny_run(algo, tmp_path / "sampled", "--eval-every", "2", "--sample-test-actions")
+    again = tiny_run(algo, tmp_path / "again", "--eval-every", "2", "--sample-test-actions")
     rows = [read_progress(run) for run in (mean, sampled, again)]
+    assert [bool(row["eval_return_ep1"]) for row in rows[1]] == [False, True, True]
     training = [c for c in rows[0][0] if not c.startswith("eval_") and c not in ("wall_time_s", "cpu_time_s")]
     evaluation = [c for c in rows[0][0] if c.startswith("eval_")]
     for row_mean, row_sampled, row_again in zip(*rows):

@@ -22,6 +22,7 @@ TINY = ["--iterations", "2", "--rl-updates-per-iter", "3", "--vae-updates-per-it
 OBS_DIM = {"point": 2, "point-dense": 2, "cheetah": 17, "ant": 29}
 HORIZON = {"point": 60, "point-dense": 60, "cheetah": 200, "ant": 200}
 FINAL_RUNS = {"point": 2, "point-dense": 2, "cheetah": 1, "ant": 1}
+EPISODES = {"point": 5, "point-dense": 5, "cheetah": 2, "ant": 2}  # per test run
 
 
 def read_progress(run_dir):
@@ -31,10 +32,11 @@ def read_progress(run_dir):
 
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory):
-    """One tiny run per env (shared by the tests below); the MuJoCo envs' final test has one run per task,
-    their 200-step episodes being most of the suite's time."""
+    """One tiny run per env (shared by the tests below); the MuJoCo envs' tests have one run per task and
+    two episodes per run, their 200-step episodes being most of the suite's time."""
     out = tmp_path_factory.mktemp("runs")
-    return {env: varibad.main(TINY + ["--env", env, "--final-runs", str(FINAL_RUNS[env]), "--out", str(out)])
+    return {env: varibad.main(TINY + ["--env", env, "--final-runs", str(FINAL_RUNS[env]),
+                                  "--eval-episodes", str(EPISODES[env]), "--out", str(out)])
             for env in ENV_NAMES}
 
 
@@ -149,16 +151,17 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert len(rows) == 2
     for column in ["iteration", "env_steps", "updates", "wall_time_s", "cpu_time_s", "q_loss", "actor_loss", "elbo_loss"]:
         assert all(math.isfinite(float(row[column])) for row in rows), column
-    for e in range(1, 6):
+    for e in range(1, EPISODES[env] + 1):
         assert all(math.isfinite(float(row[f"eval_return_ep{e}"])) for row in rows)
         assert all(math.isfinite(float(row[f"eval_success_ep{e}"])) for row in rows)
+    assert f"eval_return_ep{EPISODES[env] + 1}" not in rows[0]
     assert [int(r["updates"]) for r in rows] == [3, 6] and [int(r["vae_updates"]) for r in rows] == [2, 4]
     # 80 (100) random rollouts at iteration 0, then 10 per iteration, each of 2 episodes of H steps.
     num_train = 100 if env == "cheetah" else 80
     assert int(rows[-1]["env_steps"]) == (num_train + 2 * 10) * 2 * HORIZON[env]
 
     result = np.load(run_dir / "adaptation.npz")
-    tasks, runs, episodes, latent = 20, FINAL_RUNS[env], 5, 5
+    tasks, runs, episodes, latent = 20, FINAL_RUNS[env], EPISODES[env], 5
     assert result["returns"].shape == (tasks, runs, episodes)
     assert result["success"].shape == (tasks, runs, episodes)
     assert result["latents"].shape == result["latent_variances"].shape == (tasks, runs, latent)
