@@ -1,7 +1,13 @@
-"""The env-specific metrics that pearl.py and varibad.py both write (shared by test_pearl and test_varibad)."""
+"""What test_pearl and test_varibad share: each env's sizes, the tiny runs' test sizes, and the env-specific
+metrics that pearl.py and varibad.py both write."""
 import math
 
 import numpy as np
+
+OBS_DIM = {"point": 2, "point-dense": 2, "cheetah": 17, "ant": 29}
+HORIZON = {"point": 60, "point-dense": 60, "cheetah": 200, "ant": 200}
+FINAL_RUNS = {"point": 2, "point-dense": 2, "cheetah": 1, "ant": 1}  # test runs per test task
+EPISODES = {"point": 5, "point-dense": 5, "cheetah": 2, "ant": 2}  # per test run
 
 
 def check_env_metrics(env, result, rows):

@@ -13,15 +13,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pearl  # noqa: E402
 from envs import ENV_NAMES, SHIFT_TASKS  # noqa: E402
-from env_metric_checks import check_env_metrics  # noqa: E402
+from env_metric_checks import EPISODES, FINAL_RUNS, HORIZON, OBS_DIM, check_env_metrics  # noqa: E402
 
 TINY = ["--iterations", "2", "--rl-updates-per-iter", "3", "--tasks-per-iter", "2", "--meta-batch", "2",
         "--batch-size", "8", "--context-size", "8", "--hidden", "16", "--encoder-hidden", "16",
         "--eval-every", "1", "--final-runs", "2", "--initial-episodes", "1", "--threads", "1"]
-OBS_DIM = {"point": 2, "point-dense": 2, "cheetah": 17, "ant": 29}
-HORIZON = {"point": 60, "point-dense": 60, "cheetah": 200, "ant": 200}
-FINAL_RUNS = {"point": 2, "point-dense": 2, "cheetah": 1, "ant": 1}
-EPISODES = {"point": 5, "point-dense": 5, "cheetah": 2, "ant": 2}  # per test run
 
 
 def read_progress(run_dir):

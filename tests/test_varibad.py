@@ -14,15 +14,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import varibad  # noqa: E402
 from buffers import MultiTaskBuffer  # noqa: E402
 from envs import ENV_NAMES, SHIFT_TASKS, make_env  # noqa: E402
-from env_metric_checks import check_env_metrics  # noqa: E402
+from env_metric_checks import EPISODES, FINAL_RUNS, HORIZON, OBS_DIM, check_env_metrics  # noqa: E402
 
 TINY = ["--iterations", "2", "--rl-updates-per-iter", "3", "--vae-updates-per-iter", "2", "--tasks-per-iter", "10",
         "--meta-batch", "2", "--batch-size", "8", "--vae-batch", "2", "--elbo-terms", "4", "--hidden", "16",
         "--encoder-hidden", "16", "--eval-every", "1", "--final-runs", "2", "--threads", "1"]
-OBS_DIM = {"point": 2, "point-dense": 2, "cheetah": 17, "ant": 29}
-HORIZON = {"point": 60, "point-dense": 60, "cheetah": 200, "ant": 200}
-FINAL_RUNS = {"point": 2, "point-dense": 2, "cheetah": 1, "ant": 1}
-EPISODES = {"point": 5, "point-dense": 5, "cheetah": 2, "ant": 2}  # per test run
 
 
 def read_progress(run_dir):
