@@ -446,7 +446,7 @@ def main(argv=None):
     target_entropy = -float(act_dim)
     trained = (agent, optimizers, buffer, rng, envs)  # what a checkpoint holds, with the counters in `loop`
     loop = dict(iteration=0, checkpoint=0, env_steps=0, updates=0, vae_updates=0, rows=[])
-    with one_line_stops(lambda: resume_hint(loop, args)):
+    with one_line_stops(lambda: resume_hint(loop, args), training=lambda: loop["iteration"] < args.iterations) as stop:
         run_dir = start_run(parser, args, argv, checkpoint, loop, trained)
         elapsed = run_clock(loop)
         for iteration in range(loop["iteration"], args.iterations):
@@ -467,7 +467,7 @@ def main(argv=None):
             loop["vae_updates"] += args.vae_updates_per_iter
             row = dict(iteration=iteration, env_steps=loop["env_steps"], updates=loop["updates"],
                        vae_updates=loop["vae_updates"], **elapsed(), **losses)
-            end_iteration(run_dir, loop, row, losses, trained, args)  # evaluation, progress.csv, checkpoint
+            end_iteration(run_dir, loop, row, losses, trained, args, stop)  # evaluation, progress.csv, checkpoint
         return finish_run(run_dir, args, agent, buffer)
 
 
@@ -750,17 +750,26 @@ def torch_bytes(obj):
 
 
 @contextlib.contextmanager
-def one_line_stops(where):
+def one_line_stops(where, training=None):
     """Ctrl-C, SIGTERM and a failed write end the program with one line, the message and then where(): how
-    far it got and how to go on; exit 130 / 143 for the signals, 1 for the write."""
+    far it got and how to go on; exit 130 / 143 for the signals, 1 for the write. While training() is true
+    the first signal is only noted in the dict this yields: end_iteration then ends the run after the
+    iteration, with a checkpoint of it, so that a stop loses no training; a second signal ends it at once."""
+    stop = {"signum": None}
+
     def on_signal(signum, frame):
+        if stop["signum"] is None and training is not None and training():
+            stop["signum"] = signum
+            print(f"{signal.Signals(signum).name}: stopping after this iteration, with a checkpoint "
+                  "(a second signal stops at once)", file=sys.stderr, flush=True)
+            return
         raise Interrupted(signum)
     previous = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
-    except (Interrupted, WriteError) as stop:
-        print(f"{stop}; {where()}", file=sys.stderr, flush=True)
-        raise SystemExit(getattr(stop, "exit_code", 1)) from None
+        yield stop
+    except (Interrupted, WriteError) as error:
+        print(f"{error}; {where()}", file=sys.stderr, flush=True)
+        raise SystemExit(getattr(error, "exit_code", 1)) from None
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
@@ -874,9 +883,10 @@ def read_arguments(argv):
     return parser, args, checkpoint
 
 
-def end_iteration(run_dir, loop, row, losses, trained, args):
+def end_iteration(run_dir, loop, row, losses, trained, args, stop):
     """After an iteration's updates: the size of the largest inference window, a stop if a loss or weight
-    diverged, the periodic evaluation when due, the progress row, and a checkpoint when due."""
+    diverged, the periodic evaluation when due, the progress row, a checkpoint when due, and the end of the
+    run if a signal came (stop, from one_line_stops)."""
     agent, _, buffer, _, envs = trained
     row["inference_window_max"] = max(map(buffer.num_inference_transitions, range(len(buffer.tasks))))
     stop_if_diverged(run_dir, loop, row, agent, losses, args)
@@ -892,6 +902,10 @@ def end_iteration(run_dir, loop, row, losses, trained, args):
     log_iteration(run_dir, loop, row, args)
     if (row["iteration"] + 1) % args.checkpoint_every == 0 or last:
         save_checkpoint(run_dir, args, loop, trained)
+    if stop["signum"] is not None:  # a signal came during the iteration: end with the iteration saved
+        if loop["checkpoint"] < loop["iteration"]:
+            save_checkpoint(run_dir, args, loop, trained)
+        raise Interrupted(stop["signum"])
 
 
 def run_clock(loop):

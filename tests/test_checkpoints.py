@@ -2,7 +2,8 @@
 
 A run killed between two checkpoints and resumed is identical to the same run left alone (every
 progress.csv column but the clocks, every adaptation.npz array); a finished run extended from N to M
-iterations equals a straight M-iteration run; signals and failed writes end with one line.
+iterations equals a straight M-iteration run; a signal ends a run after its iteration, checkpointed, and
+signals and failed writes end with one line.
 """
 
 import csv
@@ -130,26 +131,37 @@ def test_resume_takes_only_threads_device_and_a_larger_iterations(algo, tmp_path
     assert stop.value.code == 2 and "does not exist" in capsys.readouterr().err
 
 
-@ALGOS
-@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
-def test_signals_end_with_one_line_naming_the_resume_command(algo, signum, code, tmp_path):
-    process = start(algo, *argv(algo, tmp_path, 40))
-    run_dir = wait_for_rows(process, tmp_path, 4)  # after the first checkpoint (3 rows)
+@pytest.mark.parametrize("algo, signum, code", [(pearl, signal.SIGINT, 130), (varibad, signal.SIGTERM, 143)],
+                         ids=["pearl-ctrl-c", "varibad-sigterm"])
+def test_a_signal_ends_the_run_after_its_iteration_and_it_resumes_to_the_same_numbers(algo, signum, code, tmp_path):
+    """The signal is noted; the run ends after the iteration it is in, with a checkpoint of that iteration, and
+    one line naming the resume command: nothing is redone, and the resumed run equals the run left alone."""
+    straight = algo.main(argv(algo, tmp_path / "straight", 8))
+    process = start(algo, *argv(algo, tmp_path / "stopped", 8))
+    run_dir = wait_for_rows(process, tmp_path / "stopped", 4)  # periodic checkpoints after 3 rows and 6
     process.send_signal(signum)
     err = process.communicate(timeout=120)[1]
     lines = [line for line in err.splitlines() if line.strip()]
-    assert process.returncode == code, err
-    assert len(lines) == 1 and "Traceback" not in err, err
-    assert lines[0].startswith(f"interrupted by {signal.Signals(signum).name}; stopped after ")
-    assert f"last checkpoint after 3; resume with: python {algo.__name__}.py --resume {run_dir}" in lines[0]
+    name, rows = signal.Signals(signum).name, len(read_progress(run_dir))
+    assert process.returncode == code and "Traceback" not in err, err
+    assert len(lines) == 2 and lines[0].startswith(f"{name}: stopping after this iteration, with a checkpoint"), err
+    assert lines[1].startswith(f"interrupted by {name}; stopped after {rows} of 8 iterations; "), err
+    assert f"last checkpoint after {rows}; resume with: python {algo.__name__}.py --resume {run_dir}" in lines[1]
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["loop"]["iteration"] == rows and 4 <= rows < 8
+    assert_same_run(straight, algo.main(["--resume", str(run_dir), "--threads", "1"]))
 
 
-def test_a_signal_before_the_first_checkpoint_says_to_start_again(tmp_path):
-    process = start(pearl, *argv(pearl, tmp_path, 40, "--checkpoint-every", "100"))
-    wait_for_rows(process, tmp_path, 1)
+def test_a_second_signal_stops_at_once(tmp_path):
+    """A second signal does not wait for the iteration: the run ends at its last checkpoint, here none yet."""
+    slow = ["--checkpoint-every", "100", "--rl-updates-per-iter", "1500"]  # seconds per iteration
+    process = start(pearl, *argv(pearl, tmp_path, 40, *slow))
+    run_dir = wait_for_rows(process, tmp_path, 1)
     process.send_signal(signal.SIGTERM)
+    assert process.stderr.readline().startswith("SIGTERM: stopping after this iteration")
+    process.send_signal(signal.SIGINT)
     err = process.communicate(timeout=120)[1]
-    assert process.returncode == 143 and "no checkpoint written (one every 100 iterations): start the run again" in err
+    assert process.returncode == 130 and "no checkpoint written (one every 100 iterations): start the run again" in err
+    assert len(read_progress(run_dir)) == 1 and not (run_dir / "checkpoint.pt").exists()
 
 
 @ALGOS
