@@ -735,9 +735,12 @@ def per_run_table(env, members, episodes):
             cpu = f"{run['cpu_time_s']:.0f}" if np.isfinite(run["cpu_time_s"]) else "–"  # not logged before
             cells += [f"{run['env_steps']:,.0f}", f"{run['wall_time_s']:.0f}", cpu]
             lines.append("| " + " | ".join(cells) + " |")
-    total = sum(run["wall_time_s"] for _, runs in members for run in runs)
-    count = sum(len(runs) for _, runs in members)
-    return lines + ["", f"{count} runs, {total:,.0f} s of training wall time in all ({total / 3600:.2f} h; "
+    # A retest (--eval-only) copies its training run's progress.csv: its training is counted once, there.
+    runs = [run for _, group in members for run in group]
+    retests = sum(1 for run in runs if run["config"].get("eval_only"))
+    total = sum(run["wall_time_s"] for run in runs if not run["config"].get("eval_only"))
+    counted = f"{len(runs)} runs" + (f" ({retests} of them retests of a saved model)" if retests else "")
+    return lines + ["", f"{counted}, {total:,.0f} s of training wall time in all ({total / 3600:.2f} h; "
                     "with --threads 1 about the CPU time).", ""]
 
 

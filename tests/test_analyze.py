@@ -180,6 +180,17 @@ def test_summary_lists_every_run_with_its_cost(output):
     assert "| varibad | long | default | 0 | 5 | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 0.600 | 0.450 | 0.300 | 0.150 | 0.000 |" in ant
 
 
+def test_a_retests_copied_training_time_is_counted_once(tmp_path):
+    """A retest of a saved model (--eval-only) carries its training run's progress.csv: the total counts it once."""
+    runs = tmp_path / "runs"
+    make_run(runs, "point", "pearl", "long", 0, 0.5, [1] * 5)  # wall time 7.5 s (3 eval rows)
+    make_run(runs, "point", "pearl", "long", 0, 0.3, [1] * 5, eval_only="runs/model.pt", sample_test_actions=False)
+    out = tmp_path / "figures"
+    assert analyze.main([str(runs), "--out", str(out)]) == 0
+    assert "2 runs (1 of them retests of a saved model), 8 s of training wall time in all" in (
+        out / "summary.md").read_text(encoding="utf-8")
+
+
 def test_ablations_are_grouped_apart_and_named(tmp_path):
     """Runs that differ in a config value (not the seed, not bookkeeping) are separate groups, named by it;
     on a tie between values the flag's default is the common one, so its group is "default"."""
