@@ -455,16 +455,19 @@ def plot_arm(groups, env, algo, name, members, base, out):
     styles = {**{key: style(key, memories) for key in base},
               **{key: style(key, memories, ARM_COLOUR) for key in members}}
     chosen = [(key, groups[key]) for key in base + members]
+    # A retest (--eval-only) of saved models has no training of its own: its copied curves would hide the base's.
+    trained = [(key, runs) for key, runs in chosen if not all(run["config"].get("eval_only") for run in runs)]
     metrics = env_metrics(env)
     fig, axes = plt.subplots(2, len(metrics), figsize=(4.3 * len(metrics), 6.2), squeeze=False, layout="constrained")
     for col, (metric, label) in enumerate(metrics):
         draw_adaptation(axes[0, col], chosen, metric, styles)
-        draw_curves(axes[1, col], chosen, metric, styles)
+        draw_curves(axes[1, col], trained, metric, styles)
         label_axis(axes[0, col], metric, label)
         label_axis(axes[1, col], metric, label, prefix="eval ")
     figure_legend(fig, axes[0])
     fig.suptitle(f"{env} / {algo}: the arm {name} (green) against the defaults\n"
-                 "top: final adaptation test per episode; bottom: periodic evaluation during training", fontsize=10)
+                 "top: final adaptation test per episode; bottom: periodic evaluation during training"
+                 + (" (none for a retest of saved models)" if len(trained) < len(chosen) else ""), fontsize=10)
     save(fig, out / f"arm_{env}_{algo}{setting_slug(name)}.png")
 
 

@@ -180,13 +180,22 @@ def test_summary_lists_every_run_with_its_cost(output):
     assert "| varibad | long | default | 0 | 5 | 0.250 | 0.250 | 0.250 | 0.250 | 0.250 | 0.600 | 0.450 | 0.300 | 0.150 | 0.000 |" in ant
 
 
-def test_a_retests_copied_training_time_is_counted_once(tmp_path):
-    """A retest of a saved model (--eval-only) carries its training run's progress.csv: the total counts it once."""
+def test_a_retests_copied_training_is_counted_and_drawn_once(tmp_path, monkeypatch):
+    """A retest of a saved model (--eval-only) carries its training run's progress.csv: the total counts it
+    once and its arm figure draws the final test of both but the training curves of the base only."""
     runs = tmp_path / "runs"
     make_run(runs, "point", "pearl", "long", 0, 0.5, [1] * 5)  # wall time 7.5 s (3 eval rows)
-    make_run(runs, "point", "pearl", "long", 0, 0.3, [1] * 5, eval_only="runs/model.pt", sample_test_actions=False)
+    make_run(runs, "point", "pearl", "long", 0, 0.3, [1] * 5, eval_only="runs/model.pt", sample_test_actions=True)
     out = tmp_path / "figures"
+    drawn = {"curves": set(), "adaptation": set()}
+    for name, kind in (("draw_curves", "curves"), ("draw_adaptation", "adaptation")):
+        original = getattr(analyze, name)
+        def record(ax, members, *rest, original=original, kind=kind, **options):
+            drawn[kind].update(key[3] for key, _ in members)
+            return original(ax, members, *rest, **options)
+        monkeypatch.setattr(analyze, name, record)
     assert analyze.main([str(runs), "--out", str(out)]) == 0
+    assert drawn["adaptation"] == {"", "sample_test_actions=True"} and drawn["curves"] == {""}, drawn
     assert "2 runs (1 of them retests of a saved model), 8 s of training wall time in all" in (
         out / "summary.md").read_text(encoding="utf-8")
 
