@@ -114,6 +114,11 @@ def is_oracle(key):
     return "oracle=True" in key[3].split()
 
 
+def is_retest(run):
+    """A `--eval-only` run: a retest of a saved model, whose progress.csv is a copy of its training run's."""
+    return bool(run["config"].get("eval_only"))
+
+
 def style(key, memories, colour=None):
     """Colour by algorithm (or `colour`), line style and marker by memory: the modes of buffers.py in their
     order, then any other memory the runs name, so a new mode gets its own style without an edit here."""
@@ -455,8 +460,8 @@ def plot_arm(groups, env, algo, name, members, base, out):
     styles = {**{key: style(key, memories) for key in base},
               **{key: style(key, memories, ARM_COLOUR) for key in members}}
     chosen = [(key, groups[key]) for key in base + members]
-    # A retest (--eval-only) of saved models has no training of its own: its copied curves would hide the base's.
-    trained = [(key, runs) for key, runs in chosen if not all(run["config"].get("eval_only") for run in runs)]
+    # A retest of saved models has no training of its own: its copied curves would hide the base's.
+    trained = [(key, runs) for key, runs in chosen if not all(is_retest(run) for run in runs)]
     metrics = env_metrics(env)
     fig, axes = plt.subplots(2, len(metrics), figsize=(4.3 * len(metrics), 6.2), squeeze=False, layout="constrained")
     for col, (metric, label) in enumerate(metrics):
@@ -738,10 +743,10 @@ def per_run_table(env, members, episodes):
             cpu = f"{run['cpu_time_s']:.0f}" if np.isfinite(run["cpu_time_s"]) else "–"  # not logged before
             cells += [f"{run['env_steps']:,.0f}", f"{run['wall_time_s']:.0f}", cpu]
             lines.append("| " + " | ".join(cells) + " |")
-    # A retest (--eval-only) copies its training run's progress.csv: its training is counted once, there.
+    # A retest's training is its training run's: counted once, there.
     runs = [run for _, group in members for run in group]
-    retests = sum(1 for run in runs if run["config"].get("eval_only"))
-    total = sum(run["wall_time_s"] for run in runs if not run["config"].get("eval_only"))
+    retests = sum(1 for run in runs if is_retest(run))
+    total = sum(run["wall_time_s"] for run in runs if not is_retest(run))
     counted = f"{len(runs)} runs" + (f" ({retests} of them retests of a saved model)" if retests else "")
     return lines + ["", f"{counted}, {total:,.0f} s of training wall time in all ({total / 3600:.2f} h; "
                     "with --threads 1 about the CPU time).", ""]
