@@ -1,14 +1,17 @@
 """Figures, a summary table and a study plan from run folders (their format: README, "The results store").
 
     python analyze.py RUNS_DIR [--out figures] [--seeds 0-4]
-    python analyze.py plan --env point --algo pearl varibad --memory long short --seeds 0-4 [--results results] [-- FLAGS]
+    python analyze.py plan --env point --algo pearl varibad --memory long short --seeds 0-4 \
+        [--results results] [-- FLAGS]
 
 Finds every run folder under RUNS_DIR (a directory holding config.json) and groups the runs across
 seeds by env, algo, memory and every other config value in which runs of the same env and algo differ
 (except the seed and bookkeeping such as --out or --threads), so that an ablation is never pooled with
 the default as if it were another seed; each group is named by those values. Writes into --out:
-  training_curves.png               eval return, success (and the extra metric where logged) against env steps, mean and std over seeds
-  adaptation.png                    return, success (and the cheetah's speed error, the ant's final distance) per test episode
+  training_curves.png               eval return, success (and the extra metric where logged) against env
+                                    steps, mean and std over seeds
+  adaptation.png                    return, success (and the cheetah's speed error, the ant's final distance)
+                                    per test episode
   tsne_<env>_<algo>.png             t-SNE of the final latents, one panel per group, with its latent order
   behaviour_<env>_<algo>_<group>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
   paths_<env>.png                   point, ant: every group's paths for one test goal (the paper's Fig. 9-10)
@@ -106,7 +109,8 @@ def figure_legend(fig, axes):
         for handle, label in zip(*ax.get_legend_handles_labels()):
             entries.setdefault(label, handle)
     if entries:
-        fig.legend(entries.values(), entries.keys(), loc="outside lower center", fontsize=7, ncols=1 + (len(entries) > 4))
+        fig.legend(entries.values(), entries.keys(), loc="outside lower center", fontsize=7,
+                   ncols=1 + (len(entries) > 4))
 
 
 def is_oracle(key):
@@ -495,10 +499,12 @@ def plot_memory_dial(groups, out):
         all_at = 2 * max(finite)  # long ("all") to the right of the largest K
         dialled = dial_seeds(cells)
         metric = "returns" if env == "cheetah" else "success"
-        value_range = (-0.02, 1.02) if metric == "success" else (None, None)  # success lies in [0, 1], its t interval need not
+        # success lies in [0, 1], its t interval need not
+        value_range = (-0.02, 1.02) if metric == "success" else (None, None)
         panels = [(lambda runs: seed_values(runs, env, metric, ALL_EPISODES), f"{METRIC_NAMES[metric]} (episodes 1-5)",
                    value_range),
-                  (lambda runs: seed_values(runs, env, metric, (2,)), f"{METRIC_NAMES[metric]} (episode 2)", value_range),
+                  (lambda runs: seed_values(runs, env, metric, (2,)), f"{METRIC_NAMES[metric]} (episode 2)",
+                   value_range),
                   (shift_values, "shift (between-task spreads)", (0, None))]
         fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.6), squeeze=False, layout="constrained")
         for ax, (values_of, ylabel, (bottom, top)) in zip(axes[0], panels):
@@ -696,11 +702,11 @@ def plot_goal_paths(groups, out):
 def write_summary(groups, path):
     lines = ["# Final adaptation test", "",
              "Per episode of the final test (adaptation.npz): mean over tasks and runs for each seed, "
-             "then mean ± sample std (ddof 1; 0 for one seed) over seeds. Success: the goal region was reached (point, ant); the "
-             "velocity band |v - v*| <= 0.5 was held over the episode's second half (cheetah, whose mean "
-             "|v - v*| there is the speed error, lower is better). A group's setting names the config "
-             "values in which it departs from the most common value among the runs of its env and algo "
-             "(default: none).", ""]
+             "then mean ± sample std (ddof 1; 0 for one seed) over seeds. Success: the goal region was "
+             "reached (point, ant); the velocity band |v - v*| <= 0.5 was held over the episode's second half "
+             "(cheetah, whose mean |v - v*| there is the speed error, lower is better). A group's setting "
+             "names the config values in which it departs from the most common value among the runs of its "
+             "env and algo (default: none).", ""]
     for env in sorted({key[0] for key in groups}):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
         episodes = max(episode_means(runs, "returns").shape[1] for _, runs in members)

@@ -51,9 +51,9 @@ def inference_window(memory, rounds, for_inference, current_round):
 
 def rl_window(memory, rounds, current_round):
     """The weight with which the RL batch samples each stored trajectory of a task (here a 0/1 mask), or
-    None for every stored transition alike. Long and short: None (PEARL's code never clears the RL buffer). Short-all, the
-    paper's wording (section 3.3, "clearing the replay buffer at the start of each training iteration"):
-    only the task's latest collection round."""
+    None for every stored transition alike. Long and short: None (PEARL's code never clears the RL buffer).
+    Short-all, the paper's wording (section 3.3, "clearing the replay buffer at the start of each training
+    iteration"): only the task's latest collection round."""
     if memory == "short-all":
         return rounds == current_round
     return None
