@@ -16,6 +16,8 @@ the default as if it were another seed; each group is named by those values. Wri
   behaviour_<env>_<algo>_<group>.png  xy paths (point, ant) or velocity (cheetah) over the 5 test episodes
   paths_<env>.png                   point, ant: every group's paths for one test goal (the paper's Fig. 9-10)
   summary.md                        the final test per episode as mean ± sample std over seeds, and every run
+  verdicts.md, dial.md              the computed verdicts of the paper's findings and of the memory dial
+  ant_study.md                      the ant study's tables: final distance per seed, periodic evaluations
 Success is "the goal region was reached" (point, ant) or "the velocity band was held over the episode's
 second half" (cheetah, whose mean |v - v*| there is the separate `speed_error`); the ant also gets
 `final_distance`, the distance to the goal at an episode's last step (standing still: 1). Half-written run
@@ -1063,15 +1065,88 @@ def write_verdicts(groups, path):
     log(f"wrote {path}")
 
 
-def write_dial_verdicts(groups, path):
-    """dial.md: the memory dial's verdicts (RESULTS.md holds a copy); no file without last-K runs."""
-    table = dial_table(groups)
-    if not table:
+def write_copied_table(lines, path):
+    """A file that RESULTS.md holds a copy of: `lines` below a do-not-edit line; no file without lines."""
+    if not lines:
         path.unlink(missing_ok=True)  # a file from an earlier store would be stale
         return
     path.write_text("\n".join(["<!-- written by analyze.py from the run folders; regenerate, do not edit -->",
-                               *table[1:], ""]), encoding="utf-8")
+                               *lines, ""]), encoding="utf-8")
     log(f"wrote {path}")
+
+
+def write_dial_verdicts(groups, path):
+    """dial.md: the memory dial's verdicts; no file without last-K runs."""
+    write_copied_table(dial_table(groups)[1:], path)
+
+
+# ----------------------------------------------------------------------------- the ant study's tables
+ANT_STUDY = ("", "oracle=True", "oracle=True sample_test_actions=False", "sample_test_actions=False")
+ALGO_NAMES = {"pearl": "PEARL", "varibad": "VariBAD"}
+
+
+def ant_study_tables(groups):
+    """The ant's runs at today's defaults (with the oracle and the mean-action retests): final distance per
+    seed and episode with its mean over seeds, then each training run's periodic evaluations nearest B/4,
+    B/2 and B (B: its iterations) beside its final test and its retest, episode 2. [] without such runs."""
+    study = {key: runs for key, runs in groups.items() if key[0] == "ant" and key[3] in ANT_STUDY}
+    if not study:
+        return []
+    seeds_ = sorted({run["seed"] for runs in study.values() for run in runs})
+
+    def name(key):
+        return f"{ALGO_NAMES[key[1]]} {key[2]}" + (f" `{key[3]}`" if key[3] else "")
+
+    def spread(values):
+        return f"{np.mean(values):.3f} ± {sample_std(values):.3f}"
+    header = (["run"] + [f"seed {seed}" for seed in seeds_] + ["mean ± std over seeds: ep 1 / 2 / 5",
+              "mean of ep 1-5", "success ep 1-5 (mean over seeds)", "wall s per run", "CPU s per run"])
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for key, runs in study.items():
+        distance, success = episode_means(runs, "final_distance"), episode_means(runs, "success")
+        by_seed = {run["seed"]: " ".join(f"{value:.3f}" for value in row) for run, row in zip(runs, distance)}
+        cells = [name(key)] + [by_seed.get(seed, "–") for seed in seeds_]
+        cells += [" / ".join(spread(distance[:, k]) for k in (0, 1, 4)), spread(distance.mean(axis=1)),
+                  " ".join(f"{value:.3f}" for value in success.mean(axis=0))]
+        for cost in ("wall_time_s", "cpu_time_s"):  # a retest's progress.csv is its training run's
+            values = [run[cost] for run in runs]
+            cells.append(f"{min(values):,.0f}-{max(values):,.0f}" if np.all(np.isfinite(values)) else "–")
+        lines.append("| " + " | ".join(cells) + " |")
+
+    header = ["run", "seed", "iterations", "CPU s", "≈ B/4", "≈ B/2", "≈ B", "final test", "mean-action retest"]
+    lines += ["", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    retests = {Path(run["config"]["eval_only"]).parent.name: run for runs in study.values() for run in runs
+               if is_retest(run)}
+
+    def cpu_seconds(value):  # runs from before progress.csv logged the CPU time lack it
+        return "–" if value in (None, "") or not np.isfinite(float(value)) else f"{float(value):,.0f}"
+
+    def episode_2(run):
+        adaptation = run["adaptation"]
+        return f"{adaptation['final_distance'][..., 1].mean():.3f} ({adaptation['success'][..., 1].mean():.3f})"
+    for key, runs in study.items():
+        for run in (run for run in runs if not is_retest(run)):
+            with open(run["folder"] / "progress.csv", newline="") as file:
+                rows = list(csv.DictReader(file))  # load_run read it: a header and at least one row
+            evals = [row for row in rows if row.get("eval_final_distance_ep2")]
+            iterations = run["config"].get("iterations") or len(rows)
+            cells = [name(key), str(run["seed"]), f"{iterations:,}", cpu_seconds(run["cpu_time_s"])]
+            for fraction in (0.25, 0.5, 1.0):
+                if not evals:  # a run from before the ant's final distance was logged
+                    cells.append("–")
+                    continue
+                row = min(evals, key=lambda row: abs(int(row["iteration"]) + 1 - fraction * iterations))
+                cells.append(f"{int(row['iteration']) + 1}, {cpu_seconds(row.get('cpu_time_s'))} s: "
+                             f"{float(row['eval_final_distance_ep2']):.3f} ({float(row['eval_success_ep2']):.2f})")
+            retest = retests.get(run["folder"].name)
+            cells += [episode_2(run), episode_2(retest) if retest else "–"]
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def write_ant_study(groups, path):
+    """ant_study.md: the ant study's two tables; no file without its runs."""
+    write_copied_table(ant_study_tables(groups), path)
 
 
 # ----------------------------------------------------------------------------- plan
@@ -1267,6 +1342,7 @@ def main(argv=None):
     write_summary(groups, args.out / "summary.md")
     write_verdicts(groups, args.out / "verdicts.md")
     write_dial_verdicts(groups, args.out / "dial.md")
+    write_ant_study(groups, args.out / "ant_study.md")
     return 0
 
 

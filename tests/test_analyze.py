@@ -706,3 +706,34 @@ def test_the_paths_figure_names_its_one_goal_once_and_each_panel_its_episodes(tm
     assert len(titles) == 2 and all("goal angle" not in title and "success 0.5 0.5" in title for title in titles)
     behaviour = drawn["behaviour_ant_pearl_long.png"]  # there each panel is another goal: each names its own
     assert all("goal angle" in ax.get_title() for ax in behaviour.axes if ax.get_title())
+
+
+def test_the_ant_study_tables_hold_each_seed_its_periodic_evaluations_and_its_retest(tmp_path):
+    """ant_study.md: today's-default ant runs only (an older setting stays out), a "–" for a seed a group
+    lacks, the evaluation nearest B/4 and B (B: the configured iterations), and each training run beside the
+    mean-action retest of its own model.pt."""
+    today = dict(iterations=8, sample_test_actions=True, oracle=False)  # 6 progress rows: B's evaluation is the last
+    make_run(tmp_path, "ant", "pearl", "long", 0, 0.3, [1] * 5, **today)
+    short = make_run(tmp_path, "ant", "pearl", "short", 0, 0.5, [1] * 5, **today)
+    make_run(tmp_path, "ant", "pearl", "short", 1, 0.7, [1] * 5, **today)
+    make_run(tmp_path, "ant", "pearl", "short", 0, 0.1, [1] * 5, **{**today, "sample_test_actions": False},
+             eval_only=str(short / "model.pt"))
+    make_run(tmp_path, "ant", "pearl", "short", 0, 0.9, [1] * 5, **{**today, "iterations": 3})  # an older arm
+    groups = analyze.group_runs(analyze.load_runs(tmp_path)[0])
+    lines = analyze.ant_study_tables(groups)
+    first, evals = lines[:lines.index("")], lines[lines.index("") + 1:]
+    rows = {line.split(" | ")[0].strip("| "): line for line in first if line.startswith("| PEARL")}
+    assert lines[0].startswith("| run | seed 0 | seed 1 | mean ± std") and len(rows) == 3  # not iterations=3
+    # the planted paths end (4 - e) * 0.15 from the goal in episode e (0-based), for every task and run
+    assert rows["PEARL long"].startswith("| PEARL long | 0.600 0.450 0.300 0.150 0.000 | – | 0.600 ± 0.000")
+    assert rows["PEARL short `sample_test_actions=False`"].endswith("| 0.100 0.100 0.100 0.100 0.100 | 8-8 | – |")
+    assert rows["PEARL short"].endswith("| 0.600 0.600 0.600 0.600 0.600 | 8-8 | – |")  # success (0.5 + 0.7) / 2
+    evals = [line for line in evals if line.startswith("| PEARL short | ")]
+    # seed 0: eval rows after iterations 2, 4, 6 with success (2, 4, 6) / 6 * 0.5 and distance 1 - success
+    assert evals[0] == ("| PEARL short | 0 | 8 | – | 2, – s: 0.833 (0.17) | 4, – s: 0.667 (0.33) | "
+                        "6, – s: 0.500 (0.50) | 0.450 (0.500) | 0.450 (0.100) |")
+    assert evals[1].endswith("| 0.450 (0.700) | – |")  # seed 1 has no retest
+    analyze.write_ant_study(groups, tmp_path / "ant_study.md")
+    assert (tmp_path / "ant_study.md").exists()
+    analyze.write_ant_study(analyze.group_runs([]), tmp_path / "ant_study.md")
+    assert not (tmp_path / "ant_study.md").exists()  # no ant study runs, no (stale) file
