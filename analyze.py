@@ -18,6 +18,8 @@ the default as if it were another seed; each group is named by those values. Wri
   summary.md                        the final test per episode as mean ± sample std over seeds, and every run
   verdicts.md, dial.md              the computed verdicts of the paper's findings and of the memory dial
   ant_study.md                      the ant study's tables: final distance per seed, periodic evaluations
+  tables.md                         the other tables RESULTS.md copies: per env a line per group and seed
+                                    (seeds < 100), the dial's runs, and every tuning run (seeds >= 100)
 Success is "the goal region was reached" (point, ant) or "the velocity band was held over the episode's
 second half" (cheetah, whose mean |v - v*| there is the separate `speed_error`); the ant also gets
 `final_distance`, the distance to the goal at an episode's last step (standing still: 1). Half-written run
@@ -190,25 +192,31 @@ def save(fig, path):
 
 # ----------------------------------------------------------------------------- reading run folders
 def read_eval_rows(rows):
-    """Evaluation rows of progress.csv as arrays: steps [n], and [n, episodes] for every metric it logs:
-    returns, success and the env's extra one (the cheetah's speed_error, the ant's final_distance)."""
+    """Evaluation rows of progress.csv as arrays: steps, iteration (1-based), wall_time_s and cpu_time_s
+    (NaN where not logged) [n], and [n, episodes] for every metric it logs: returns, success and the env's
+    extra one (the cheetah's speed_error, the ant's final_distance)."""
     episodes = sum(1 for column in rows[0] if column and column.startswith("eval_return_ep"))
     columns = {"returns": "return", "success": "success"}
     columns.update({c[5:-4]: c[5:-4] for c in rows[0] if c and c.startswith("eval_") and c.endswith("_ep1")
                     and c[5:-4] not in ("return", "success")})
-    steps, values = [], {key: [] for key in columns}
+    clocks, values = {"steps": [], "iteration": [], "wall_time_s": [], "cpu_time_s": []}, {key: [] for key in columns}
     for row in rows:
         try:  # non-eval rows have empty cells; a half-written last line has missing ones
             row_values = {key: [float(row[f"eval_{name}_ep{k + 1}"]) for k in range(episodes)]
                           for key, name in columns.items()}
-            step = float(row["env_steps"])
+            row_clocks = dict(steps=float(row["env_steps"]), wall_time_s=float(row["wall_time_s"]),
+                              iteration=float(row.get("iteration") or "nan") + 1)
         except (KeyError, TypeError, ValueError):
             continue
-        steps.append(step)
-        for key, value in row_values.items():
-            values[key].append(value)
-    shape = (len(steps), episodes)
-    return {"steps": np.array(steps), **{key: np.array(value).reshape(shape) for key, value in values.items()}}
+        try:  # runs from before progress.csv logged the CPU time lack it
+            row_clocks["cpu_time_s"] = float(row["cpu_time_s"])
+        except (KeyError, TypeError, ValueError):
+            row_clocks["cpu_time_s"] = float("nan")
+        for key, value in (*row_clocks.items(), *row_values.items()):
+            (clocks if key in clocks else values)[key].append(value)
+    shape = (len(clocks["steps"]), episodes)
+    return {**{key: np.array(value) for key, value in clocks.items()},
+            **{key: np.array(value).reshape(shape) for key, value in values.items()}}
 
 
 def load_run(folder):
@@ -1080,9 +1088,65 @@ def write_dial_verdicts(groups, path):
     write_copied_table(dial_table(groups)[1:], path)
 
 
+# ----------------------------------------------------------------------------- RESULTS.md's tables
+# RESULTS.md holds a copy of each table between <!-- table NAME: begin --> and <!-- table NAME: end -->, as
+# tables.md has them: `--seeds 0-4` gives the study's tables, `--seeds 100-199` the tuning runs'.
+TUNING_SEEDS = 100  # the defaults were tuned on seeds >= 100; the study's seeds lie below
+TABLE_METRICS = {"point": "success", "cheetah": "returns", "ant": "final_distance"}
+DIGITS = {"returns": 1}  # 3 for the others
+ALGO_NAMES = {"pearl": "PEARL", "varibad": "VariBAD"}
+SKIPPED_KEYS = BOOKKEEPING | {"env", "algo", "memory", "seed"}
+
+
+def episode_values(values, metric):
+    return " ".join(f"{value:.{DIGITS.get(metric, 3)}f}" for value in values)
+
+
+def cpu_seconds(value):
+    return f"{value:,.0f}" if np.isfinite(value) else "–"  # runs from before progress.csv logged the CPU time
+
+
+def markdown_table(header, rows):
+    return ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def run_name(key, shared=""):
+    """"PEARL short `oracle=True`": the algorithm, the memory and the group's setting less the `shared` parts."""
+    rest = " ".join(part for part in key[3].split() if part not in shared.split())
+    return f"{ALGO_NAMES[key[1]]} {key[2]}" + (f" `{rest}`" if rest else "")
+
+
+def seed_table(cells, metric, shared=None):
+    """Per group (a line): the final test's metric per seed and episode, its mean ± std over seeds in episodes
+    1, 2 and 5 and over episodes 1-5, the success per episode (mean over seeds) where the metric is another,
+    and the runs' cost (the CPU time where every run logged it). `shared`: {algo: setting parts left out of
+    every name}."""
+    digits = DIGITS.get(metric, 3)
+    seeds_ = sorted({run["seed"] for runs in cells.values() for run in runs})
+
+    def spread(values):
+        return f"{np.mean(values):.{digits}f} ± {sample_std(values):.{digits}f}"
+    header = (["run"] + [f"seed {seed}" for seed in seeds_] + ["mean ± std over seeds: ep 1 / 2 / 5", "mean of ep 1-5"]
+              + ["success ep 1-5 (mean over seeds)"] * (metric != "success") + ["wall s per run"])
+    costs = ["wall_time_s"]
+    if all(np.isfinite(run["cpu_time_s"]) for runs in cells.values() for run in runs):
+        header, costs = header + ["CPU s per run"], costs + ["cpu_time_s"]
+    rows = []
+    for key, runs in cells.items():
+        values, success = episode_means(runs, metric), episode_means(runs, "success")
+        by_seed = {run["seed"]: episode_values(row, metric) for run, row in zip(runs, values)}
+        cells_ = [run_name(key, (shared or {}).get(key[1], ""))] + [by_seed.get(seed, "–") for seed in seeds_]
+        cells_ += [" / ".join(spread(values[:, k]) for k in (0, 1, 4)), spread(values.mean(axis=1))]
+        if metric != "success":
+            cells_.append(episode_values(success.mean(axis=0), "success"))
+        for cost in costs:  # a retest's progress.csv is its training run's
+            cells_.append(f"{min(run[cost] for run in runs):,.0f}-{max(run[cost] for run in runs):,.0f}")
+        rows.append(cells_)
+    return markdown_table(header, rows)
+
+
 # ----------------------------------------------------------------------------- the ant study's tables
 ANT_STUDY = ("", "oracle=True", "oracle=True sample_test_actions=False", "sample_test_actions=False")
-ALGO_NAMES = {"pearl": "PEARL", "varibad": "VariBAD"}
 
 
 def ant_study_tables(groups):
@@ -1092,61 +1156,138 @@ def ant_study_tables(groups):
     study = {key: runs for key, runs in groups.items() if key[0] == "ant" and key[3] in ANT_STUDY}
     if not study:
         return []
-    seeds_ = sorted({run["seed"] for runs in study.values() for run in runs})
-
-    def name(key):
-        return f"{ALGO_NAMES[key[1]]} {key[2]}" + (f" `{key[3]}`" if key[3] else "")
-
-    def spread(values):
-        return f"{np.mean(values):.3f} ± {sample_std(values):.3f}"
-    header = (["run"] + [f"seed {seed}" for seed in seeds_] + ["mean ± std over seeds: ep 1 / 2 / 5",
-              "mean of ep 1-5", "success ep 1-5 (mean over seeds)", "wall s per run", "CPU s per run"])
-    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-    for key, runs in study.items():
-        distance, success = episode_means(runs, "final_distance"), episode_means(runs, "success")
-        by_seed = {run["seed"]: " ".join(f"{value:.3f}" for value in row) for run, row in zip(runs, distance)}
-        cells = [name(key)] + [by_seed.get(seed, "–") for seed in seeds_]
-        cells += [" / ".join(spread(distance[:, k]) for k in (0, 1, 4)), spread(distance.mean(axis=1)),
-                  " ".join(f"{value:.3f}" for value in success.mean(axis=0))]
-        for cost in ("wall_time_s", "cpu_time_s"):  # a retest's progress.csv is its training run's
-            values = [run[cost] for run in runs]
-            cells.append(f"{min(values):,.0f}-{max(values):,.0f}" if np.all(np.isfinite(values)) else "–")
-        lines.append("| " + " | ".join(cells) + " |")
+    lines = seed_table(study, "final_distance")
 
     header = ["run", "seed", "iterations", "CPU s", "≈ B/4", "≈ B/2", "≈ B", "final test", "mean-action retest"]
-    lines += ["", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     retests = {Path(run["config"]["eval_only"]).parent.name: run for runs in study.values() for run in runs
                if is_retest(run)}
-
-    def cpu_seconds(value):  # runs from before progress.csv logged the CPU time lack it
-        return "–" if value in (None, "") or not np.isfinite(float(value)) else f"{float(value):,.0f}"
 
     def episode_2(run):
         adaptation = run["adaptation"]
         return f"{adaptation['final_distance'][..., 1].mean():.3f} ({adaptation['success'][..., 1].mean():.3f})"
+    rows = []
     for key, runs in study.items():
         for run in (run for run in runs if not is_retest(run)):
-            with open(run["folder"] / "progress.csv", newline="") as file:
-                rows = list(csv.DictReader(file))  # load_run read it: a header and at least one row
-            evals = [row for row in rows if row.get("eval_final_distance_ep2")]
-            iterations = run["config"].get("iterations") or len(rows)
-            cells = [name(key), str(run["seed"]), f"{iterations:,}", cpu_seconds(run["cpu_time_s"])]
+            curve = run["curve"]
+            iterations = run["config"].get("iterations") or int(np.nanmax(curve["iteration"], initial=0))
+            cells = [run_name(key), str(run["seed"]), f"{iterations:,}", cpu_seconds(run["cpu_time_s"])]
             for fraction in (0.25, 0.5, 1.0):
-                if not evals:  # a run from before the ant's final distance was logged
+                if "final_distance" not in curve or not len(curve["steps"]):  # logged before the ant's distance was
                     cells.append("–")
                     continue
-                row = min(evals, key=lambda row: abs(int(row["iteration"]) + 1 - fraction * iterations))
-                cells.append(f"{int(row['iteration']) + 1}, {cpu_seconds(row.get('cpu_time_s'))} s: "
-                             f"{float(row['eval_final_distance_ep2']):.3f} ({float(row['eval_success_ep2']):.2f})")
+                i = int(np.argmin(np.abs(curve["iteration"] - fraction * iterations)))
+                cells.append(f"{curve['iteration'][i]:.0f}, {cpu_seconds(curve['cpu_time_s'][i])} s: "
+                             f"{curve['final_distance'][i, 1]:.3f} ({curve['success'][i, 1]:.2f})")
             retest = retests.get(run["folder"].name)
-            cells += [episode_2(run), episode_2(retest) if retest else "–"]
-            lines.append("| " + " | ".join(cells) + " |")
-    return lines
+            rows.append(cells + [episode_2(run), episode_2(retest) if retest else "–"])
+    return lines + [""] + markdown_table(header, rows)
 
 
 def write_ant_study(groups, path):
     """ant_study.md: the ant study's two tables; no file without its runs."""
     write_copied_table(ant_study_tables(groups), path)
+
+
+# ----------------------------------------------------------------------------- the other tables
+def departures(run):
+    """The command-line flags in which a run departs from today's defaults of its script and env, or
+    "defaults"; a value its config lacks is the one it had then (recorded_setting)."""
+    defaults = flag_defaults(run["algo"], run["env"])
+    keys = [key for key in {**run["config"], **defaults} if key not in SKIPPED_KEYS]
+    flags = []
+    for key in keys:
+        value, flag = recorded_setting(run, key, defaults), "--" + key.replace("_", "-")
+        if value != defaults.get(key):
+            flags.append(flag if value is True else f"--no-{flag[2:]}" if value is False else f"{flag} {value}")
+    return " ".join(flags) or "defaults"
+
+
+def study_tables(groups):
+    """{name: lines}: per env a line per group with its seeds (the ant: the groups that ant_study.md leaves
+    out, the CPU-hour study, "ant-hour"), and each dial run of the point robot and the cheetah."""
+    tables = {}
+    study = {key: [run for run in runs if run["seed"] < TUNING_SEEDS] for key, runs in groups.items()}
+    for env, metric in TABLE_METRICS.items():
+        cells = {key: runs for key, runs in study.items() if runs and key[0] == env and not is_dial(key[2])
+                 and not (env == "ant" and key[3] in ANT_STUDY)}
+        if cells:  # a setting every group of an algorithm shares names the table, not its lines
+            shared = {algo: " ".join(set.intersection(*[set(key[3].split()) for key in cells if key[1] == algo]))
+                      for algo in {key[1] for key in cells}}
+            tables["ant-hour" if env == "ant" else env] = seed_table(cells, metric, shared)
+        dialled = {key: runs for key, runs in study.items() if runs and key[0] == env and not key[3]
+                   and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)}
+        on_dial = dial_seeds(dialled)
+        rows = []
+        for key, runs in sorted(dialled.items(), key=lambda item: (item[0][1], dial_position(item[0][2]))):
+            k = {"short": "1 (short)", "long": "all (long)"}.get(key[2], str(memory_rounds(key[2])))
+            for run in (run for run in runs if (key[1], run["seed"]) in on_dial):
+                adaptation = run["adaptation"]  # runs from before the shift was measured lack it
+                shift = [f"{adaptation[name].mean():.{digits}f}" if name in adaptation else "–"
+                         for name, digits in (("shift_distance", 3), ("shift_mmd", 4))]
+                rows.append([key[1], k, str(run["seed"]), episode_values(adaptation[metric].mean(axis=(0, 1)), metric),
+                             *shift, cpu_seconds(run["cpu_time_s"])])
+        if rows:
+            header = ["algo", "K", "seed", f"{METRIC_NAMES[metric]} ep 1-5", "shift (between-task spreads)", "MMD²",
+                      "CPU s"]
+            tables[f"dial-{env}"] = markdown_table(header, rows)
+    return tables
+
+
+def tuning_tables(groups):
+    """{name: lines}: per env every tuning run (seed >= 100) with its departures from today's defaults; the
+    ant's also the periodic evaluations of its oracle runs (tune-ant-evals) and, at episode 2, of PEARL
+    short at today's defaults but for the budget (tune-ant-budget)."""
+    tuning = [run for runs in groups.values() for run in runs if run["seed"] >= TUNING_SEEDS]
+    tables = {}
+    for env, metric in TABLE_METRICS.items():
+        runs = sorted((run for run in tuning if run["env"] == env),
+                      key=lambda run: (run["algo"], run["seed"], run["folder"].name))
+        if not runs:
+            continue
+        extra = [metric] if metric != "success" else []
+        header = (["algo", "memory", "seed", "departures from today's defaults", "env steps", "wall s"]
+                  + [f"{METRIC_NAMES[m]} ep 1-5" for m in extra + ["success"]])
+        tables[f"tune-{env}"] = markdown_table(header, [
+            [run["algo"], run["memory"], str(run["seed"]), f"`{departures(run)}`", f"{run['env_steps']:,.0f}",
+             f"{run['wall_time_s']:,.0f}", *(episode_values(run["adaptation"][m].mean(axis=(0, 1)), m)
+                                            for m in extra + ["success"])] for run in runs])
+    ant = sorted((run for run in tuning if run["env"] == "ant" and not is_retest(run)), key=lambda run: run["folder"].name)
+    retests = {Path(run["config"]["eval_only"]).parent.name: run for run in tuning
+               if is_retest(run) and run["config"].get("sample_test_actions")}
+
+    def minutes(curve, i):  # the CPU time where progress.csv logged it, else the wall time
+        clock = curve["cpu_time_s"] if np.all(np.isfinite(curve["cpu_time_s"])) else curve["wall_time_s"]
+        return f"{clock[i] / 60:.0f}"
+
+    def final_test(run):
+        return f"{run['adaptation']['final_distance'].mean():.3f} ({run['adaptation']['success'].mean():.3f})"
+    rows = []
+    for run in (run for run in ant if run["config"].get("oracle")):
+        curve, retest = run["curve"], retests.get(run["folder"].name)
+        evals = ", ".join(f"{minutes(curve, i)}: {curve['final_distance'][i].mean():.3f} "
+                          f"({curve['success'][i].mean():.2f})" for i in range(len(curve["steps"])))
+        clock = "CPU" if np.all(np.isfinite(curve["cpu_time_s"])) else "wall"
+        rows.append([f"`{departures(run)}`", f"{run['config']['iterations']:,}", clock, evals, final_test(run),
+                     final_test(retest) if retest else "–"])
+    if rows:
+        header = ["departures from today's defaults", "iterations", "clock", "periodic evaluations, CPU-minutes: "
+                  "final distance (success), mean over episodes 1-5", "final test: final distance (success)",
+                  "final test, sampled actions"]
+        tables["tune-ant-evals"] = markdown_table(header, rows)
+    budget = [run for run in ant if run["algo"] == "pearl" and run["memory"] == "short"
+              and re.fullmatch(r"--iterations \d+", departures(run))]
+    if budget:
+        tables["tune-ant-budget"] = [line for run in budget for line in textwrap.wrap(", ".join(
+            f"{minutes(run['curve'], i)}: {run['curve']['final_distance'][i, 1]:.3f} ({run['curve']['success'][i, 1]:.2f})"
+            for i in range(len(run["curve"]["steps"]))) + ".", 110)]
+    return tables
+
+
+def write_results_tables(groups, path):
+    """tables.md: RESULTS.md's tables of these runs, each between its markers; no file without one."""
+    tables = {**study_tables(groups), **tuning_tables(groups)}
+    write_copied_table([line for name, lines in tables.items() for line in
+                        [f"<!-- table {name}: begin -->", *lines, f"<!-- table {name}: end -->"]], path)
 
 
 # ----------------------------------------------------------------------------- plan
@@ -1343,6 +1484,7 @@ def main(argv=None):
     write_verdicts(groups, args.out / "verdicts.md")
     write_dial_verdicts(groups, args.out / "dial.md")
     write_ant_study(groups, args.out / "ant_study.md")
+    write_results_tables(groups, args.out / "tables.md")
     return 0
 
 

@@ -726,8 +726,9 @@ def test_the_ant_study_tables_hold_each_seed_its_periodic_evaluations_and_its_re
     assert lines[0].startswith("| run | seed 0 | seed 1 | mean ± std") and len(rows) == 3  # not iterations=3
     # the planted paths end (4 - e) * 0.15 from the goal in episode e (0-based), for every task and run
     assert rows["PEARL long"].startswith("| PEARL long | 0.600 0.450 0.300 0.150 0.000 | – | 0.600 ± 0.000")
-    assert rows["PEARL short `sample_test_actions=False`"].endswith("| 0.100 0.100 0.100 0.100 0.100 | 8-8 | – |")
-    assert rows["PEARL short"].endswith("| 0.600 0.600 0.600 0.600 0.600 | 8-8 | – |")  # success (0.5 + 0.7) / 2
+    # no CPU time column: these runs' progress.csv does not log it
+    assert rows["PEARL short `sample_test_actions=False`"].endswith("| 0.100 0.100 0.100 0.100 0.100 | 8-8 |")
+    assert rows["PEARL short"].endswith("| 0.600 0.600 0.600 0.600 0.600 | 8-8 |")  # success (0.5 + 0.7) / 2
     evals = [line for line in evals if line.startswith("| PEARL short | ")]
     # seed 0: eval rows after iterations 2, 4, 6 with success (2, 4, 6) / 6 * 0.5 and distance 1 - success
     assert evals[0] == ("| PEARL short | 0 | 8 | – | 2, – s: 0.833 (0.17) | 4, – s: 0.667 (0.33) | "
@@ -737,3 +738,39 @@ def test_the_ant_study_tables_hold_each_seed_its_periodic_evaluations_and_its_re
     assert (tmp_path / "ant_study.md").exists()
     analyze.write_ant_study(analyze.group_runs([]), tmp_path / "ant_study.md")
     assert not (tmp_path / "ant_study.md").exists()  # no ant study runs, no (stale) file
+
+
+def test_results_tables_split_the_study_from_the_tuning_runs_and_name_each_departure(tmp_path):
+    """tables.md: the study's table per env holds seeds below 100 only, with each seed's planted success and
+    its mean ± std; the dial lists its runs by K; a tuning run (seed >= 100) is listed with the flags in which
+    it departs from today's defaults, whose values a config lacks being the ones it had then."""
+    for seed, level in ((0, 0.2), (1, 0.4), (100, 0.9)):
+        make_run(tmp_path, "point", "pearl", "short", seed, level, [1] * 5)
+        make_run(tmp_path, "point", "pearl", "long", seed, level / 2, [1] * 5)
+    make_run(tmp_path, "point", "pearl", "last-2", 0, 0.3, [1] * 5)
+    make_run(tmp_path, "point", "pearl", "short", 101, 0.6, [1] * 5, gamma=0.5, dense_critic=True)
+    make_run(tmp_path, "ant", "pearl", "short", 100, 0.7, [1] * 5, oracle=True, iterations=9)
+    groups = analyze.group_runs(analyze.load_runs(tmp_path)[0])
+    study = analyze.study_tables(groups)
+    assert sorted(study) == ["dial-point", "point"]
+    assert study["point"][0] == "| run | seed 0 | seed 1 | mean ± std over seeds: ep 1 / 2 / 5 | mean of ep 1-5 | wall s per run |"
+    assert study["point"][2:] == [  # sorted groups: long, last-2, short; 0.3 and 0.2: std of (0.1, 0.2), (0.2, 0.4)
+        "| PEARL long | 0.100 0.100 0.100 0.100 0.100 | 0.200 0.200 0.200 0.200 0.200 | 0.150 ± 0.071 / 0.150 ± 0.071 / "
+        "0.150 ± 0.071 | 0.150 ± 0.071 | 8-8 |",
+        "| PEARL short | 0.200 0.200 0.200 0.200 0.200 | 0.400 0.400 0.400 0.400 0.400 | 0.300 ± 0.141 / 0.300 ± 0.141 / "
+        "0.300 ± 0.141 | 0.300 ± 0.141 | 8-8 |"]
+    dial = [line.split(" | ")[:3] for line in study["dial-point"][2:]]
+    assert dial == [["| pearl", "1 (short)", "0"], ["| pearl", "2", "0"], ["| pearl", "all (long)", "0"]]  # seed 1: no last-K
+    tuning = analyze.tuning_tables(groups)
+    assert sorted(tuning) == ["tune-ant", "tune-ant-evals", "tune-point"]
+    departures = {line.split(" | ")[2]: line.split(" | ")[3] for line in tuning["tune-point"][2:] if "| short |" in line}
+    assert departures == {"100": "`defaults`", "101": "`--gamma 0.5 --dense-critic`"}
+    # the ant's test default is sampled actions; a config from before the flag ran on the mean action
+    assert tuning["tune-ant"][2].split(" | ")[3] == "`--oracle --iterations 9 --no-sample-test-actions`"
+    # its evaluations (distance 1 - success, success (1, 2, 3) / 3 * 0.7) on the wall clock: no CPU time logged
+    assert tuning["tune-ant-evals"][2].split(" | ")[2:4] == ["wall", "0: 0.767 (0.23), 0: 0.533 (0.47), 0: 0.300 (0.70)"]
+    analyze.write_results_tables(groups, tmp_path / "tables.md")
+    text = (tmp_path / "tables.md").read_text()
+    assert text.count("<!-- table ") == 2 * 5 and "<!-- table tune-point: begin -->\n| algo | memory | seed |" in text
+    analyze.write_results_tables(analyze.group_runs([]), tmp_path / "tables.md")
+    assert not (tmp_path / "tables.md").exists()

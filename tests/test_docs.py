@@ -1,6 +1,7 @@
 """The documents agree with the store: the README's verdict table is figures/verdicts.md, RESULTS.md's dial
-table and ant study tables are figures/dial.md and figures/ant_study.md, and these files are what analyze.py
-computes from results/ today."""
+table, ant study tables and every other table are figures/dial.md, figures/ant_study.md and the blocks of
+figures/tables.md (study seeds) and figures/tuning/tables.md (tuning seeds), and these files are what
+analyze.py computes from results/ today."""
 
 import re
 import sys
@@ -13,6 +14,7 @@ sys.path.insert(0, str(ROOT))
 
 import analyze  # noqa: E402
 
+TABLE = re.compile(r"<!-- table (\S+): begin -->\n(.*?)<!-- table \1: end -->", re.S)
 BLOCK = re.compile(r"<!-- figures/verdicts.md: begin -->\n(.*?)<!-- figures/verdicts.md: end -->", re.S)
 
 
@@ -45,6 +47,26 @@ def test_results_md_tables_are_what_the_store_gives(tmp_path, name, write):
         block = re.findall(rf"<!-- figures/{name}: begin -->\n(.*?)<!-- figures/{name}: end -->",
                            (ROOT / "RESULTS.md").read_text(encoding="utf-8"), re.S)
         assert block == [committed.read_text(encoding="utf-8")], f"paste figures/{name} into RESULTS.md"
+
+
+@pytest.mark.parametrize("seeds, out", [(range(5), "figures"), (range(100, 200), "figures/tuning")])
+def test_tables_md_is_what_the_store_gives(tmp_path, seeds, out):
+    """analyze.py results --seeds 0-4 --out figures (and 100-199 --out figures/tuning), byte for byte."""
+    runs, _ = analyze.load_runs(ROOT / "results", set(seeds))
+    analyze.write_results_tables(analyze.group_runs(runs), tmp_path / "tables.md")
+    assert (tmp_path / "tables.md").read_bytes() == (ROOT / out / "tables.md").read_bytes(), (
+        f"{out}/tables.md is stale: run python analyze.py results --seeds {seeds[0]}-{seeds[-1]} --out {out}")
+
+
+def test_results_md_tables_are_the_blocks_of_tables_md():
+    """Each table of RESULTS.md is the block of its name in one of the two tables.md, and each block is there."""
+    generated = {}
+    for out in ("figures", "figures/tuning"):
+        generated.update(TABLE.findall((ROOT / out / "tables.md").read_text(encoding="utf-8")))
+    pasted = TABLE.findall((ROOT / "RESULTS.md").read_text(encoding="utf-8"))
+    assert sorted(name for name, _ in pasted) == sorted(generated), "RESULTS.md needs each table once"
+    stale = [name for name, block in pasted if block != generated[name]]
+    assert not stale, f"paste these blocks of tables.md into RESULTS.md: {stale}"
 
 
 def test_the_documents_speak_for_themselves():
