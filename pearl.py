@@ -39,7 +39,7 @@ ALGO = "pearl"
 # Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
 # reward_scale multiplies rewards in the Bellman target (oyster): with alpha it sets the entropy weight
 # (effective alpha = alpha / reward_scale), and it sets the critic loss against the KL term.
-# checkpoint_every: about 10 CPU-minutes of training between checkpoints.
+# checkpoint_every: 8-20 CPU-minutes of training between checkpoints.
 ENV_DEFAULTS = {
     # point: oyster's sparse-point-robot.json SAC setting (discount 0.9, reward scale 100, kl_lambda 1);
     # the README's tuning section has the runs that chose it.
@@ -555,7 +555,7 @@ def add_run_flags(p, memory):
                    "slower beside another busy process: tests/benchmark.py busy)")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--checkpoint-every", type=int_in(1, 10**7),
-                   help="iterations between checkpoints, also written at the end (per-env default: ~10 CPU-minutes)")
+                   help="iterations between checkpoints, also written at the end (per-env default: 8-20 CPU-minutes)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its checkpoint.pt; takes only --threads, "
                    "--device and a larger --iterations (to extend a finished run)")
     p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test of a model.pt or "

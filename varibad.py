@@ -38,7 +38,7 @@ from envs import ENV_NAMES, SHIFT_TASKS, derive_seed, make_env, make_shift_envs,
 
 ALGO = "varibad"
 # Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
-# checkpoint_every: about 10 CPU-minutes of training between checkpoints.
+# checkpoint_every: 8-20 CPU-minutes of training between checkpoints.
 ENV_DEFAULTS = {
     # point: BOReL's SAC discount 0.9 and entropy weight 0.01 (args_point_robot_sparse.py), chosen on tuning
     # seeds (README, "Tuning runs")
@@ -561,7 +561,7 @@ def add_run_flags(p, memory):
                    "slower beside another busy process: tests/benchmark.py busy)")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--checkpoint-every", type=int_in(1, 10**7),
-                   help="iterations between checkpoints, also written at the end (per-env default: ~10 CPU-minutes)")
+                   help="iterations between checkpoints, also written at the end (per-env default: 8-20 CPU-minutes)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its checkpoint.pt; takes only --threads, "
                    "--device and a larger --iterations (to extend a finished run)")
     p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test of a model.pt or "
