@@ -102,7 +102,7 @@ def output(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("name", FIGURES + ["summary.md", "verdicts.md"])
+@pytest.mark.parametrize("name", FIGURES + ["summary.md", "verdicts.md", "tables.md"])
 def test_every_output_is_written(output, name):
     size = (output / name).stat().st_size
     assert 0 < size < 300_000
