@@ -1255,9 +1255,11 @@ def tuning_tables(groups):
     retests = {Path(run["config"]["eval_only"]).parent.name: run for run in tuning
                if is_retest(run) and run["config"].get("sample_test_actions")}
 
-    def minutes(curve, i):  # the CPU time where progress.csv logged it, else the wall time
-        clock = curve["cpu_time_s"] if np.all(np.isfinite(curve["cpu_time_s"])) else curve["wall_time_s"]
-        return f"{clock[i] / 60:.0f}"
+    def clock(curve):  # the CPU time where progress.csv logged it, else the wall time
+        return ("CPU", curve["cpu_time_s"]) if np.all(np.isfinite(curve["cpu_time_s"])) else ("wall", curve["wall_time_s"])
+
+    def minutes(curve, i):
+        return f"{clock(curve)[1][i] / 60:.0f}"
 
     def final_test(run):
         return f"{run['adaptation']['final_distance'].mean():.3f} ({run['adaptation']['success'].mean():.3f})"
@@ -1266,8 +1268,7 @@ def tuning_tables(groups):
         curve, retest = run["curve"], retests.get(run["folder"].name)
         evals = ", ".join(f"{minutes(curve, i)}: {curve['final_distance'][i].mean():.3f} "
                           f"({curve['success'][i].mean():.2f})" for i in range(len(curve["steps"])))
-        clock = "CPU" if np.all(np.isfinite(curve["cpu_time_s"])) else "wall"
-        rows.append([f"`{departures(run)}`", f"{run['config']['iterations']:,}", clock, evals, final_test(run),
+        rows.append([f"`{departures(run)}`", f"{run['config']['iterations']:,}", clock(curve)[0], evals, final_test(run),
                      final_test(retest) if retest else "–"])
     if rows:
         header = ["departures from today's defaults", "iterations", "clock", "periodic evaluations, CPU-minutes: "
