@@ -97,6 +97,10 @@ def seeds(n):
     return f"{n} seed" + "s" * (n != 1)
 
 
+def markdown_table(header, rows):
+    return ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
 def group_label(key, width=None):
     _, algo, memory, setting = key
     label = f"{algo} / {memory}" + (f" / {setting}" if setting else "")
@@ -724,15 +728,15 @@ def write_summary(groups, path):
         names = {"success": "success", "returns": "return", **{m: name for m, name, _ in EXTRA_METRICS.values()}}
         header = ["env", "algo", "memory", "setting", "seeds"]
         header += [f"{names[metric]} ep {k + 1}" for metric in metrics for k in range(episodes)]
-        lines += [f"## {env}", "", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+        rows = []
         for (_, algo, memory, setting), runs in members:
             cells = [env, algo, memory, setting or "default", ", ".join(str(run["seed"]) for run in runs)]
             for metric in metrics:
                 per_seed = episode_means(runs, metric)
                 cells += [f"{per_seed[:, k].mean():.2f} ± {sample_std(per_seed[:, k]):.2f}" if k < per_seed.shape[1]
                           else "–" for k in range(episodes)]
-            lines.append("| " + " | ".join(cells) + " |")
-        lines.append("")
+            rows.append(cells)
+        lines += [f"## {env}", "", *markdown_table(header, rows), ""]
         lines += per_run_table(env, members, episodes)
     path.write_text("\n".join(lines), encoding="utf-8")
     log(f"wrote {path}")
@@ -745,8 +749,8 @@ def per_run_table(env, members, episodes):
     header = ["algo", "memory", "setting", "seed", "test runs"] + [f"success ep {k + 1}" for k in range(episodes)]
     header += [f"{name} ep {k + 1}" for _, name in extra for k in range(episodes)]
     header += ["latent order"]
-    lines = [f"### {env}: every run", "", "| " + " | ".join(header + ["env steps", "wall s", "CPU s"]) + " |",
-             "|" + " --- |" * (len(header) + 3)]
+    header += ["env steps", "wall s", "CPU s"]
+    rows = []
     for (_, algo, memory, setting), runs in members:
         for run in runs:
             success = run["adaptation"]["success"].mean(axis=(0, 1))
@@ -758,7 +762,8 @@ def per_run_table(env, members, episodes):
             cells.append(f"{latent_order(run['adaptation']['latents'], run['adaptation']['tasks'], env):.3f}")
             cpu = f"{run['cpu_time_s']:.0f}" if np.isfinite(run["cpu_time_s"]) else "–"  # not logged before
             cells += [f"{run['env_steps']:,.0f}", f"{run['wall_time_s']:.0f}", cpu]
-            lines.append("| " + " | ".join(cells) + " |")
+            rows.append(cells)
+    lines = [f"### {env}: every run", "", *markdown_table(header, rows)]
     # A retest's training is its training run's: counted once, there.
     runs = [run for _, group in members for run in group]
     retests = sum(1 for run in runs if is_retest(run))
@@ -1011,16 +1016,15 @@ def dial_table(groups):
             "within ±margin per doubling, the margin spread over the dial's doublings. The shift against "
             "adaptation: Spearman's rho over the runs of every K, with its Fisher-z interval (pooled over K, so "
             "a shared trend along K alone also makes it negative). The labels follow the rule of verdicts.md.")
-    lines = ["", textwrap.fill(rule, 110), "",
-             "| env | algo | quantity | claim | per seed | estimate [95% CI] | test | verdict |", "|" + " --- |" * 8]
+    header = ["env", "algo", "quantity", "claim", "per seed", "estimate [95% CI]", "test", "verdict"]
     names = {"<": "falls", ">": "grows", "=": "no effect", "-": "negative"}
+    table = []
     for row in rows:
         claim = names[row["claim"]] + (f" (±{row['margin']:g})" if row["claim"] == "=" else "")
-        lines.append(" | ".join([f"| {row['env']}", row["algo"], row["what"], claim,
-                                 " ".join(f"{v:+.3f}" for v in row["values"]) or "–",
-                                 f"{row['estimate']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]", row["test"],
-                                 f"**{row['label']}**"]) + " |")
-    return lines
+        table.append([row["env"], row["algo"], row["what"], claim, " ".join(f"{v:+.3f}" for v in row["values"]) or "–",
+                      f"{row['estimate']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]", row["test"],
+                      f"**{row['label']}**"])
+    return ["", textwrap.fill(rule, 110), "", *markdown_table(header, table)]
 
 
 def compared_cells(cell_a, cell_b):
@@ -1043,8 +1047,9 @@ def write_verdicts(groups, path):
     def values(xs):
         return " ".join(f"{x:.3f}" for x in xs)
 
-    lines = ["| finding | env | metric (episodes) | a − b | claim | per-seed a | per-seed b | a − b [95% CI] | test "
-             "| verdict | seeds to decide |", "|" + " --- |" * 11]
+    header = ["finding", "env", "metric (episodes)", "a − b", "claim", "per-seed a", "per-seed b", "a − b [95% CI]",
+              "test", "verdict", "seeds to decide"]
+    rows = []
     for row in verdict_rows(groups):
         episodes = f"ep {row['episodes'][0]}" if len(row["episodes"]) == 1 else (
             f"ep {row['episodes'][0]}-{row['episodes'][-1]}" if row["episodes"] else "final latents")
@@ -1053,11 +1058,10 @@ def write_verdicts(groups, path):
         test = (f"paired, seeds {','.join(map(str, row['seeds'][0]))}" if row["paired"] else
                 f"Welch, seeds {','.join(map(str, row['seeds'][0]))} / {','.join(map(str, row['seeds'][1]))}")
         decide = "–" if row["label"] != "inconclusive" else (str(row["decide"]) if row["decide"] else "> 100")
-        lines.append(" | ".join([f"| {row['finding'].split('.')[0]}", row["env"],
-                                 f"{METRIC_NAMES[row['metric']]} ({episodes})",
-                                 compared_cells(row["cell_a"], row["cell_b"]), claim, values(row["a"]),
-                                 values(row["b"]), f"{row['difference']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]",
-                                 test, f"**{row['label']}**", decide]) + " |")
+        rows.append([row["finding"].split(".")[0], row["env"], f"{METRIC_NAMES[row['metric']]} ({episodes})",
+                     compared_cells(row["cell_a"], row["cell_b"]), claim, values(row["a"]), values(row["b"]),
+                     f"{row['difference']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]", test,
+                     f"**{row['label']}**", decide])
     rule = ("A cell's value per seed is the metric's mean over the test tasks, the test runs and the episodes "
             "named (latent order: of the final latents). a − b is paired by seed within an algorithm (its long "
             "and short runs of a seed share the initial networks and the env seeds), Welch's unpaired t test "
@@ -1068,7 +1072,7 @@ def write_verdicts(groups, path):
             "to decide: the seeds per cell at which an inconclusive verdict would be decided if the observed "
             "mean and sample std held.")
     text = "\n".join(["<!-- written by analyze.py from the run folders; regenerate, do not edit -->",
-                      *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "", *lines, ""])
+                      *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "", *markdown_table(header, rows), ""])
     path.write_text(text, encoding="utf-8")
     log(f"wrote {path}")
 
@@ -1104,10 +1108,6 @@ def episode_values(values, metric):
 
 def cpu_seconds(value):
     return f"{value:,.0f}" if np.isfinite(value) else "–"  # runs from before progress.csv logged the CPU time
-
-
-def markdown_table(header, rows):
-    return ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
 
 
 def run_name(key, shared=""):

@@ -34,13 +34,6 @@ def test_the_readme_verdict_table_is_figures_verdicts_md():
         "the README's verdict table differs from figures/verdicts.md: paste the file between the markers")
 
 
-def test_figures_verdicts_md_is_what_the_store_gives(tmp_path):
-    """Regenerated from results/ with the study seeds, byte for byte (analyze.py results --seeds 0-4)."""
-    analyze.write_verdicts(store_groups(0, 4), tmp_path / "verdicts.md")
-    assert (tmp_path / "verdicts.md").read_bytes() == (ROOT / "figures" / "verdicts.md").read_bytes(), (
-        "figures/verdicts.md is stale: run python analyze.py results --seeds 0-4 --out figures")
-
-
 @pytest.mark.parametrize("name, write", [("dial.md", "write_dial_verdicts"), ("ant_study.md", "write_ant_study")])
 def test_results_md_tables_are_what_the_store_gives(tmp_path, name, write):
     """The memory dial's verdicts (only once the store holds last-K runs) and the ant study's tables,
@@ -55,12 +48,14 @@ def test_results_md_tables_are_what_the_store_gives(tmp_path, name, write):
         assert block == [committed.read_text(encoding="utf-8")], f"paste figures/{name} into RESULTS.md"
 
 
+@pytest.mark.parametrize("name, write", [("verdicts.md", "write_verdicts"), ("summary.md", "write_summary"),
+                                         ("tables.md", "write_results_tables")])
 @pytest.mark.parametrize("first, last, out", [(0, 4, "figures"), (100, 199, "figures/tuning")])
-def test_tables_md_is_what_the_store_gives(tmp_path, first, last, out):
+def test_the_written_tables_are_what_the_store_gives(tmp_path, name, write, first, last, out):
     """analyze.py results --seeds 0-4 --out figures (and 100-199 --out figures/tuning), byte for byte."""
-    analyze.write_results_tables(store_groups(first, last), tmp_path / "tables.md")
-    assert (tmp_path / "tables.md").read_bytes() == (ROOT / out / "tables.md").read_bytes(), (
-        f"{out}/tables.md is stale: run python analyze.py results --seeds {first}-{last} --out {out}")
+    getattr(analyze, write)(store_groups(first, last), tmp_path / name)
+    assert (tmp_path / name).read_bytes() == (ROOT / out / name).read_bytes(), (
+        f"{out}/{name} is stale: run python analyze.py results --seeds {first}-{last} --out {out}")
 
 
 def test_results_md_tables_are_the_blocks_of_tables_md():
