@@ -1072,7 +1072,8 @@ def write_verdicts(groups, path):
             "to decide: the seeds per cell at which an inconclusive verdict would be decided if the observed "
             "mean and sample std held.")
     text = "\n".join(["<!-- written by analyze.py from the run folders; regenerate, do not edit -->",
-                      *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "", *markdown_table(header, rows), ""])
+                      *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "",
+                      *markdown_table(header, rows), ""])
     path.write_text(text, encoding="utf-8")
     log(f"wrote {path}")
 

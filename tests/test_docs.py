@@ -1,7 +1,7 @@
 """The documents agree with the store: the README's verdict table is figures/verdicts.md, RESULTS.md's dial
 table, ant study tables and every other table are figures/dial.md, figures/ant_study.md and the blocks of
-figures/tables.md (study seeds) and figures/tuning/tables.md (tuning seeds), and these files are what
-analyze.py computes from results/ today."""
+figures/tables.md (study seeds) and figures/tuning/tables.md (tuning seeds), and these files (with both
+summary.md and verdicts.md) are what analyze.py computes from results/ today."""
 
 import functools
 import re
