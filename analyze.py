@@ -33,12 +33,12 @@ import csv
 import errno
 import functools
 import hashlib
-import importlib
 import io
 import json
 import os
 import re
 import shlex
+import subprocess
 import sys
 import tempfile
 import textwrap
@@ -295,13 +295,35 @@ def load_run(folder):
                 curve=read_eval_rows(rows), adaptation=adaptation, **cost)
 
 
+# What analyze.py asks an algorithm script, in a child process: it reads run folders and never imports an
+# algorithm file itself (nor torch). The child prints [settings, ADDED_LATER] as JSON on its last line.
+ASK_SCRIPT = """import contextlib, io, json, sys
+import {algo} as script
+with contextlib.redirect_stdout(io.StringIO()):
+    _, args = script.parse_args(sys.argv[1:])
+print(json.dumps([vars(args), script.ADDED_LATER]))"""
+
+
+class ScriptRefused(ValueError):
+    """The script rejected the command line it was asked to resolve (its argparse error)."""
+
+
 @functools.cache
+def script_settings(algo, argv):
+    """[settings, added_later] of `python ALGO.py ARGV` today: {key: value} of the settings a run would resolve
+    to, and {key: value} the script records for configs from before a flag existed (its ADDED_LATER)."""
+    answer = subprocess.run([sys.executable, "-c", ASK_SCRIPT.format(algo=algo), *argv], capture_output=True,
+                            text=True, cwd=Path(__file__).resolve().parent)
+    if answer.returncode != 0:
+        lines = answer.stderr.strip().splitlines() or [f"exit code {answer.returncode}"]
+        raise ScriptRefused(lines[-1].partition("error: ")[2] or lines[-1])
+    return json.loads(answer.stdout.strip().splitlines()[-1])
+
+
 def flag_defaults(algo, env):
     """{config key: the value a run of `env` resolves it to today when the flag is not given}, from the
     script's own parse_args: what a run had before the flag existed."""
-    with contextlib.redirect_stdout(io.StringIO()):
-        _, args = importlib.import_module(algo).parse_args(["--env", env])
-    return vars(args)
+    return script_settings(algo, ("--env", env))[0]
 
 
 def recorded_setting(run, key, defaults):
@@ -309,7 +331,7 @@ def recorded_setting(run, key, defaults):
     its script records for that time (ADDED_LATER), else the flag's default (`defaults`, resolved today)."""
     if key in run["config"]:
         return run["config"][key]
-    before_flag = importlib.import_module(run["algo"]).ADDED_LATER.get(key)
+    before_flag = script_settings(run["algo"], ("--env", run["env"]))[1].get(key)
     return defaults.get(key) if before_flag is None else before_flag
 
 
@@ -1328,15 +1350,12 @@ def parse_seeds(text):
 def resolved_config(parser, algo, env, memory, extra):
     """The settings a cell's command resolves to with today's defaults, from the script's own parse_args
     (so a run made before a default changed does not count as done)."""
-    script = importlib.import_module(algo)  # pearl.py / varibad.py next to this file
-    messages = io.StringIO()
+    argv = ("--env", env, "--memory", memory, *extra)
     try:
-        with contextlib.redirect_stderr(messages):
-            _, args = script.parse_args(["--env", env, "--memory", memory, *extra])
-    except SystemExit:
-        reason = messages.getvalue().strip().splitlines()[-1].partition("error: ")[2]
-        parser.error(f"{shlex.join([f'{algo}.py', '--env', env, '--memory', memory, *extra])}: {reason}")
-    return {key: value for key, value in vars(args).items() if key not in BOOKKEEPING}
+        settings = script_settings(algo, argv)[0]
+    except ScriptRefused as reason:
+        parser.error(f"{shlex.join([f'{algo}.py', *argv])}: {reason}")
+    return {key: value for key, value in settings.items() if key not in BOOKKEEPING}
 
 
 def run_matches(run, expected, defaults):

@@ -466,8 +466,8 @@ def main(argv=None):
                 refresh_beliefs(agent, buffer, args.device)
             loop["updates"] += args.rl_updates_per_iter
             loop["vae_updates"] += args.vae_updates_per_iter
-            row = dict(iteration=iteration, env_steps=loop["env_steps"], updates=loop["updates"],
-                       vae_updates=loop["vae_updates"], **elapsed(), **losses)
+            row = dict(iteration=iteration, env_steps=loop["env_steps"], updates=loop["updates"], **elapsed(),
+                       vae_updates=loop["vae_updates"], **losses)
             end_iteration(run_dir, loop, row, losses, trained, args, stop)  # evaluation, progress.csv, checkpoint
         return finish_run(run_dir, args, agent, buffer)
 

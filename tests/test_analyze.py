@@ -236,6 +236,21 @@ def test_regeneration_is_byte_for_byte(tmp_path):
         assert (first / name).read_bytes() == (second / name).read_bytes(), name
 
 
+def test_analyze_never_imports_an_algorithm_file(tmp_path):
+    """It reads run folders: the scripts' defaults (for naming groups and for plan) come from a child process,
+    so neither pearl.py, varibad.py nor torch enters analyze.py's own process."""
+    runs = build_runs(tmp_path / "runs")
+    probe = ("import sys, analyze\n"
+             f"assert analyze.main([{str(runs)!r}, '--out', {str(tmp_path / 'figures')!r}]) == 0\n"
+             "assert analyze.main(['plan', '--env', 'point', '--algo', 'pearl', 'varibad', '--memory', 'long',\n"
+             f"                    '--seeds', '0-1', '--results', {str(runs)!r}]) == 0\n"
+             "print('loaded:', sorted({'pearl', 'varibad', 'torch'} & set(sys.modules)))")
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    assert "python varibad.py --env point --memory long --seed 0" in result.stdout  # plan asked the scripts
+    assert result.stdout.strip().splitlines()[-1] == "loaded: []"
+
+
 def test_seeds_option_selects_runs(tmp_path):
     runs = build_runs(tmp_path / "runs")
     out = tmp_path / "figures"

@@ -67,6 +67,7 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
 
     rows = read_progress(run_dir)
     assert len(rows) == 2
+    assert list(rows[0])[:4] == ["iteration", "env_steps", "updates", "wall_time_s"]  # the format's first columns
     for column in ["iteration", "env_steps", "updates", "wall_time_s", "cpu_time_s", "q_loss", "actor_loss", "kl"]:
         assert all(math.isfinite(float(row[column])) for row in rows), column
     for e in range(1, EPISODES[env] + 1):
