@@ -1496,7 +1496,10 @@ def main(argv=None):
                      (f" and has a seed in {args.seeds[0]}-{args.seeds[-1]} ({complete} complete)" if args.seeds else
                       " (see above)"))
     checked_out_dir(parser, args.out)
-    groups = group_runs(runs)
+    try:
+        groups = group_runs(runs)  # names each group by its departures from the scripts' defaults
+    except ScriptRefused as reason:
+        parser.error(f"asking the algorithm scripts for their defaults failed: {reason}")
     log(f"found {len(runs)} runs in {len(groups)} groups")
     for key, members in groups.items():
         seeds_ = [run["seed"] for run in members]

@@ -251,6 +251,18 @@ def test_analyze_never_imports_an_algorithm_file(tmp_path):
     assert result.stdout.strip().splitlines()[-1] == "loaded: []"
 
 
+def test_a_script_that_cannot_answer_is_one_clear_error(tmp_path, monkeypatch, capsys):
+    """Where the scripts cannot run (here: as if torch were missing), analyze.py says so in one line."""
+    runs = build_runs(tmp_path / "runs")
+    monkeypatch.setattr(analyze, "ASK_SCRIPT", "raise ModuleNotFoundError(\"No module named 'torch'\")")
+    analyze.script_settings.cache_clear()
+    with pytest.raises(SystemExit) as stop:
+        analyze.main([str(runs), "--out", str(tmp_path / "figures")])
+    assert stop.value.code == 2
+    assert "asking the algorithm scripts for their defaults failed: ModuleNotFoundError: No module named 'torch'" in (
+        capsys.readouterr().err)
+
+
 def test_seeds_option_selects_runs(tmp_path):
     runs = build_runs(tmp_path / "runs")
     out = tmp_path / "figures"
