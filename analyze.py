@@ -296,34 +296,49 @@ def load_run(folder):
 
 
 # What analyze.py asks an algorithm script, in a child process: it reads run folders and never imports an
-# algorithm file itself (nor torch). The child prints [settings, ADDED_LATER] as JSON on its last line.
+# algorithm file itself (nor torch). The child gets a JSON list of command lines and prints, as JSON on its
+# last line, [an answer per command line: the settings it resolves to or the script's error, ADDED_LATER].
 ASK_SCRIPT = """import contextlib, io, json, sys
 import {algo} as script
-with contextlib.redirect_stdout(io.StringIO()):
-    _, args = script.parse_args(sys.argv[1:])
-print(json.dumps([vars(args), script.ADDED_LATER]))"""
+answers = []
+for argv in json.loads(sys.argv[1]):
+    errors = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(errors):
+            answers.append(vars(script.parse_args(argv)[1]))
+    except SystemExit:
+        answers.append(errors.getvalue().strip().splitlines()[-1].partition("error: ")[2])
+print(json.dumps([answers, script.ADDED_LATER]))"""
 
 
 class ScriptRefused(ValueError):
-    """The script rejected the command line it was asked to resolve (its argparse error)."""
+    """An algorithm script could not answer (it failed to start, or rejected a command line)."""
 
 
-@functools.cache
-def script_settings(algo, argv):
-    """[settings, added_later] of `python ALGO.py ARGV` today: {key: value} of the settings a run would resolve
-    to, and {key: value} the script records for configs from before a flag existed (its ADDED_LATER)."""
-    answer = subprocess.run([sys.executable, "-c", ASK_SCRIPT.format(algo=algo), *argv], capture_output=True,
-                            text=True, cwd=Path(__file__).resolve().parent)
+def ask_script(algo, command_lines):
+    """What `python ALGO.py ARGV` resolves its settings to today, for each ARGV, from one child process: the
+    answers ({key: value}, or the script's error message) and the script's ADDED_LATER."""
+    answer = subprocess.run([sys.executable, "-c", ASK_SCRIPT.format(algo=algo), json.dumps(command_lines)],
+                            capture_output=True, text=True, cwd=Path(__file__).resolve().parent)
     if answer.returncode != 0:
-        lines = answer.stderr.strip().splitlines() or [f"exit code {answer.returncode}"]
-        raise ScriptRefused(lines[-1].partition("error: ")[2] or lines[-1])
+        raise ScriptRefused((answer.stderr.strip().splitlines() or [f"exit code {answer.returncode}"])[-1])
     return json.loads(answer.stdout.strip().splitlines()[-1])
 
 
+@functools.cache
+def script_defaults(algo):
+    """({env: the settings a run of env resolves to when no flag is given}, {key: the value the script records
+    for configs from before its flag existed}): what a run had before a flag existed."""
+    answers, added_later = ask_script(algo, [["--env", env] for env in ENV_NAMES])
+    refused = [answer for answer in answers if isinstance(answer, str)]
+    if refused:
+        raise ScriptRefused(f"{algo}.py: {refused[0]}")
+    return dict(zip(ENV_NAMES, answers)), added_later
+
+
 def flag_defaults(algo, env):
-    """{config key: the value a run of `env` resolves it to today when the flag is not given}, from the
-    script's own parse_args: what a run had before the flag existed."""
-    return script_settings(algo, ("--env", env))[0]
+    """{config key: the value a run of `env` resolves it to today when the flag is not given}."""
+    return script_defaults(algo)[0][env]
 
 
 def recorded_setting(run, key, defaults):
@@ -331,7 +346,7 @@ def recorded_setting(run, key, defaults):
     its script records for that time (ADDED_LATER), else the flag's default (`defaults`, resolved today)."""
     if key in run["config"]:
         return run["config"][key]
-    before_flag = script_settings(run["algo"], ("--env", run["env"]))[1].get(key)
+    before_flag = script_defaults(run["algo"])[1].get(key)
     return defaults.get(key) if before_flag is None else before_flag
 
 
@@ -1347,15 +1362,22 @@ def parse_seeds(text):
     return sorted(set(seeds_))
 
 
-def resolved_config(parser, algo, env, memory, extra):
-    """The settings a cell's command resolves to with today's defaults, from the script's own parse_args
-    (so a run made before a default changed does not count as done)."""
-    argv = ("--env", env, "--memory", memory, *extra)
-    try:
-        settings = script_settings(algo, argv)[0]
-    except ScriptRefused as reason:
-        parser.error(f"{shlex.join([f'{algo}.py', *argv])}: {reason}")
-    return {key: value for key, value in settings.items() if key not in BOOKKEEPING}
+def resolved_configs(parser, cells, extra):
+    """{(env, algo, memory): the settings the cell's command (with the flags `extra`) resolves to with today's
+    defaults}, from the scripts' own parse_args (so a run made before a default changed does not count as done)."""
+    resolved = {}
+    for algo in sorted({algo for _, algo, _ in cells}):
+        mine = [cell for cell in cells if cell[1] == algo]
+        command_lines = [["--env", env, "--memory", memory, *extra] for env, _, memory in mine]
+        try:
+            answers, _ = ask_script(algo, command_lines)
+        except ScriptRefused as reason:
+            parser.error(f"asking {algo}.py for its settings failed: {reason}")
+        for cell, argv, answer in zip(mine, command_lines, answers):
+            if isinstance(answer, str):
+                parser.error(f"{shlex.join([f'{algo}.py', *argv])}: {answer}")
+            resolved[cell] = {key: value for key, value in answer.items() if key not in BOOKKEEPING}
+    return resolved
 
 
 def run_matches(run, expected, defaults):
@@ -1416,9 +1438,8 @@ def plan(argv):
     for flag, folder in (("--results", args.results), ("--out", args.out)):
         if folder.exists() and not folder.is_dir():
             parser.error(f"{flag} {folder} is not a directory")
-    expected = {(env, algo, memory): resolved_config(parser, algo, env, memory, extra)
-                for env in args.env for algo in args.algo for memory in args.memory}
-    defaults = {cell: resolved_config(parser, cell[1], cell[0], cell[2], []) for cell in expected}
+    cells = [(env, algo, memory) for env in args.env for algo in args.algo for memory in args.memory]
+    expected, defaults = resolved_configs(parser, cells, extra), resolved_configs(parser, cells, [])
     done, resumable = set(), {}
     for folder in {args.results, args.out}:
         if folder.is_dir():

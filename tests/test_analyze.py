@@ -255,7 +255,7 @@ def test_a_script_that_cannot_answer_is_one_clear_error(tmp_path, monkeypatch, c
     """Where the scripts cannot run (here: as if torch were missing), analyze.py says so in one line."""
     runs = build_runs(tmp_path / "runs")
     monkeypatch.setattr(analyze, "ASK_SCRIPT", "raise ModuleNotFoundError(\"No module named 'torch'\")")
-    analyze.script_settings.cache_clear()
+    analyze.script_defaults.cache_clear()
     with pytest.raises(SystemExit) as stop:
         analyze.main([str(runs), "--out", str(tmp_path / "figures")])
     assert stop.value.code == 2
