@@ -1439,7 +1439,8 @@ def plan(argv):
         if folder.exists() and not folder.is_dir():
             parser.error(f"{flag} {folder} is not a directory")
     cells = [(env, algo, memory) for env in args.env for algo in args.algo for memory in args.memory]
-    expected, defaults = resolved_configs(parser, cells, extra), resolved_configs(parser, cells, [])
+    expected = resolved_configs(parser, cells, extra)
+    defaults = resolved_configs(parser, cells, []) if extra else expected  # the cells' commands without `extra`
     done, resumable = set(), {}
     for folder in {args.results, args.out}:
         if folder.is_dir():
