@@ -30,8 +30,9 @@ TASK_SEED = 1337  # one fixed draw of the task sets, shared by every run, algori
 GOAL_RADIUS = 0.2  # success disc around the goal (point robot and ant)
 VELOCITY_BAND = 0.5  # cheetah's sparse bonus: |v - v*| <= 0.5
 SEED_PURPOSES = ("train", "eval", "test")  # training envs, periodic evaluation, final adaptation test
-SEED_STREAMS = ("env", "agent", "shift-env", "shift-agent")  # an env's resets, the agent's own noise (PEARL's
-# z at evaluation), and the same two for the representation-shift measurement on train tasks
+SEED_STREAMS = ("env", "agent", "shift-env", "shift-agent", "shift-floor")  # an env's resets, the agent's own
+# noise (PEARL's z at evaluation), the same two for the representation-shift measurement on train tasks, and
+# the shift's second training-style draw (its noise floor)
 SHIFT_TASKS = tuple(range(0, 80, 4))  # the 20 train tasks whose representation shift is measured: 0, 4, .., 76
 
 

@@ -379,6 +379,8 @@ def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, ora
               for key in episodes[0]}
     if oracle_latents is not None:
         mu, var = oracle_latents, torch.zeros_like(oracle_latents)
+    else:
+        result["context"] = torch.cat(context, dim=1)  # [envs, transitions, ctx_dim], for the shift
     result["latents"] = mu.cpu().numpy().reshape(shape[0], runs, -1)  # the final posterior's mean and variance
     result["latent_variances"] = var.cpu().numpy().reshape(shape[0], runs, -1)
     return result
@@ -389,21 +391,26 @@ def representation_shift(agent, buffer, args, purpose):
     """The paper's proposed mechanism, measured: do the task latents the encoder was trained on differ from
     those it infers at test time? For each train task in SHIFT_TASKS, q(z | c) from training-style context
     (--context-size transitions drawn from the task's memory window, as the losses draw them) against
-    q(z | c) from test-time context: all transitions of the first adaptation episodes, as many as one
-    collection round gives the context (at most --eval-episodes), used whole as the test uses them. On the
-    MuJoCo envs that is more transitions than --context-size, which narrows the product of Gaussians while
-    its mean stays a precision-weighted average (`--encoder gru` also reads a longer sequence). Own seeds:
-    it never draws from the training RNG."""
+    q(z | c) from test-time context: --context-size transitions drawn from the first adaptation episodes
+    (as many as one collection round gives the context, at most --eval-episodes), so both posteriors rest
+    on as many transitions. A second, independent training-style draw is the shift's noise floor. Own
+    seeds: it never draws from the training RNG."""
     shift_envs = make_shift_envs(args.env, args.seed, purpose)
     rng = np.random.default_rng(derive_seed(args.seed, purpose, stream="shift-agent"))
+    floor_rng = np.random.default_rng(derive_seed(args.seed, purpose, stream="shift-floor"))
     generator = torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream="shift-agent"))
-    contexts = [buffer.sample_context(task, args.context_size, rng) for task in SHIFT_TASKS]
-    train_mu, train_var = agent.encoder(stack_contexts(contexts, args.device))
+    train_mu, train_var = agent.encoder(stack_contexts(
+        [buffer.sample_context(task, args.context_size, rng) for task in SHIFT_TASKS], args.device))
+    floor_mu, floor_var = agent.encoder(stack_contexts(
+        [buffer.sample_context(task, args.context_size, floor_rng) for task in SHIFT_TASKS], args.device))
     episodes = min(args.prior_episodes + args.posterior_episodes, args.eval_episodes)  # no more than a test has
-    test = adaptation_test(agent, shift_envs, 1, episodes, args.device, generator,
-                           sample_actions=args.sample_test_actions)
-    return shift_statistics(train_mu.cpu().numpy(), train_var.cpu().numpy(), test["latents"][:, 0],
-                            test["latent_variances"][:, 0])
+    context = adaptation_test(agent, shift_envs, 1, episodes, args.device, generator,
+                              sample_actions=args.sample_test_actions)["context"]
+    picks = np.sort(floor_rng.integers(0, context.shape[1], size=(len(SHIFT_TASKS), args.context_size)), axis=1)
+    rows = torch.arange(len(SHIFT_TASKS), device=context.device)[:, None]
+    test_mu, test_var = agent.encoder(context[rows, torch.as_tensor(picks, device=context.device)])
+    return dict(shift_statistics(*(x.cpu().numpy() for x in (train_mu, train_var, test_mu, test_var))),
+                shift_floor_latents=floor_mu.cpu().numpy(), shift_floor_variances=floor_var.cpu().numpy())
 
 
 def evaluate(agent, args, purpose, runs, buffer=None):
@@ -414,6 +421,7 @@ def evaluate(agent, args, purpose, runs, buffer=None):
     oracle_latents = oracle_z([env.task for env in test_envs], args) if args.oracle else None
     result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device, generator, oracle_latents,
                              args.sample_test_actions)
+    result.pop("context", None)
     result["tasks"] = test_envs[0].test_tasks
     if buffer is not None and not args.oracle:
         result.update(representation_shift(agent, buffer, args, purpose))

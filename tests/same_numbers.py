@@ -1,0 +1,90 @@
+"""Check that a change changes no number: run the same commands with two copies of the code and compare.
+
+    python tests/same_numbers.py OLD_CODE_DIR NEW_CODE_DIR [--out DIR] [--quick]
+
+Each copy runs every command below in its own folder (point: 12 iterations with a checkpoint, stopped by
+`--iterations 6` and resumed to 12; cheetah and ant: 3 iterations). Every progress.csv column except the
+clocks, and every adaptation.npz array both runs wrote, must be equal; keys only one side wrote are listed.
+Not a unit test: it needs two copies of the code and minutes of CPU."""
+import argparse
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+CLOCKS = {"wall_time_s", "cpu_time_s"}
+TINY = ["--final-runs", "2", "--threads", "1", "--eval-every", "4"]
+COMMANDS = [  # (name, script, arguments); a name ending in "+resume" resumes that run to --iterations 12
+    ("point", "pearl", ["--env", "point", "--iterations", "12", "--checkpoint-every", "6", *TINY]),
+    ("point", "varibad", ["--env", "point", "--iterations", "12", "--checkpoint-every", "6", *TINY]),
+    ("cheetah", "pearl", ["--env", "cheetah", "--iterations", "3", "--final-runs", "1", "--threads", "1"]),
+    ("cheetah", "varibad", ["--env", "cheetah", "--iterations", "3", "--final-runs", "1", "--threads", "1"]),
+    ("ant", "pearl", ["--env", "ant", "--iterations", "3", "--final-runs", "1", "--threads", "1"]),
+    ("ant", "varibad", ["--env", "ant", "--iterations", "3", "--final-runs", "1", "--threads", "1"]),
+]
+
+
+def run(code, script, arguments, out):
+    """Run one command in `code`; a point run is stopped after 6 iterations and resumed to its end."""
+    command = [sys.executable, f"{script}.py", *arguments, "--out", str(out)]
+    if "--checkpoint-every" in arguments:  # point: train 6 iterations, then resume to 12
+        first = [*command]
+        first[first.index("--iterations") + 1] = "6"
+        subprocess.run(first, cwd=code, check=True, capture_output=True)
+        folder = next(out.iterdir())
+        subprocess.run([sys.executable, f"{script}.py", "--resume", str(folder), "--iterations", "12",
+                        "--threads", "1"], cwd=code, check=True, capture_output=True)
+    else:
+        subprocess.run(command, cwd=code, check=True, capture_output=True)
+    return next(out.iterdir())
+
+
+def compare(old, new):
+    """Lines saying what differs between two run folders (none: equal)."""
+    problems = []
+    with open(old / "progress.csv") as a, open(new / "progress.csv") as b:
+        rows_a, rows_b = list(csv.DictReader(a)), list(csv.DictReader(b))
+    if len(rows_a) != len(rows_b):
+        problems.append(f"progress.csv: {len(rows_a)} rows against {len(rows_b)}")
+    columns = (set(rows_a[0]) & set(rows_b[0])) - CLOCKS
+    for column in sorted(columns):
+        if [r[column] for r in rows_a] != [r[column] for r in rows_b]:
+            problems.append(f"progress.csv column {column} differs")
+    for column in sorted(set(rows_a[0]) ^ set(rows_b[0])):
+        problems.append(f"progress.csv column {column} only in {'old' if column in rows_a[0] else 'new'}")
+    with np.load(old / "adaptation.npz") as a, np.load(new / "adaptation.npz") as b:
+        for key in sorted(set(a.files) | set(b.files)):
+            if key not in a.files or key not in b.files:
+                problems.append(f"adaptation.npz key {key} only in {'old' if key in a.files else 'new'}")
+            elif not np.array_equal(a[key], b[key], equal_nan=True):
+                problems.append(f"adaptation.npz {key} differs")
+    return problems
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("old", type=Path)
+    parser.add_argument("new", type=Path)
+    parser.add_argument("--out", type=Path, default=Path("/tmp/same-numbers"))
+    parser.add_argument("--only", nargs="*", help="envs to run (default: all)")
+    args = parser.parse_args()
+    failed = False
+    for env, script, arguments in COMMANDS:
+        if args.only and env not in args.only:
+            continue
+        folders = []
+        for side, code in (("old", args.old), ("new", args.new)):
+            out = args.out / side / f"{env}-{script}"
+            subprocess.run(["rm", "-rf", str(out)], check=True)
+            out.mkdir(parents=True)
+            folders.append(run(code.resolve(), script, arguments, out.resolve()))
+        problems = compare(*folders)
+        failed |= bool(problems)
+        print(f"{env:8s} {script:8s} " + ("equal" if not problems else "; ".join(problems)), flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
