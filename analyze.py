@@ -17,6 +17,7 @@ the default as if it were another seed; each group is named by those values. Wri
   paths_<env>.png                   point, ant: every group's paths for one test goal (the paper's Fig. 9-10)
   summary.md                        the final test per episode as mean ± sample std over seeds, and every run
   verdicts.md, dial.md              the computed verdicts of the paper's findings and of the memory dial
+  scorecard.md                      the findings x envs, one word each, from verdicts.md
   ant_study.md                      the ant study's tables: final distance per seed, periodic evaluations
   tables.md                         the other tables RESULTS.md copies: per env a line per group and seed
                                     (seeds < 100), the dial's runs, and every tuning run (seeds >= 100)
@@ -34,7 +35,9 @@ import errno
 import functools
 import hashlib
 import io
+import itertools
 import json
+import math
 import os
 import re
 import shlex
@@ -58,10 +61,7 @@ from threadpoolctl import threadpool_limits  # a scikit-learn dependency
 
 from buffers import MEMORY_MODES, memory_rounds  # numpy only: the memory modes and their number of rounds
 
-try:
-    from envs import ENV_NAMES, GOAL_RADIUS  # the env names; the success disc around the goal (point, ant)
-except ImportError:  # envs needs gymnasium and mujoco; the figures do not
-    ENV_NAMES, GOAL_RADIUS = ("point", "point-dense", "cheetah", "ant"), 0.2
+from envs import ENV_NAMES, GOAL_RADIUS, make_task_sets  # names, the goal disc (point, ant), the task sets
 
 CHEETAH_DT = 0.05  # HalfCheetah-v5: frame_skip 5 x timestep 0.01 s
 SPEED_BAND = 0.5  # the cheetah's sparse bonus band |v - v*| <= 0.5 (envs.VELOCITY_BAND)
@@ -539,10 +539,36 @@ def plot_arm(groups, env, algo, name, members, base, out):
     save(fig, out / f"arm_{env}_{algo}{setting_slug(name)}.png")
 
 
+def shift_measures(adaptation):
+    """The representation shift from a run's stored latents (results/README.md): per task the distance
+    between its training-style and test-time latents in units of the spread between tasks (the root-mean-
+    square distance of the training-style latents from their centre), its mean; the same between the two
+    training-style draws, the measurement's noise floor (NaN for runs from before the second draw); and the
+    share of tasks whose test-time latent lies nearest their own training-style latent (chance: 1/20)."""
+    train, test = adaptation["shift_train_latents"], adaptation["shift_test_latents"]
+    spread = np.sqrt(((train - train.mean(0)) ** 2).sum(1).mean())
+    with np.errstate(divide="ignore", invalid="ignore"):  # a spread of 0: z ignores the task, NaN
+        shift = float(np.mean(np.linalg.norm(train - test, axis=1) / spread))
+        floor = (float(np.mean(np.linalg.norm(train - adaptation["shift_floor_latents"], axis=1) / spread))
+                 if "shift_floor_latents" in adaptation else float("nan"))
+    nearest = np.argmin(((test[:, None] - train[None]) ** 2).sum(-1), axis=1)
+    return dict(shift=shift, floor=floor, own=float(np.mean(nearest == np.arange(len(train)))))
+
+
 def shift_values(runs):
-    """{seed: the final test's mean representation shift (between-task spreads)} for the runs that measured it."""
-    return {run["seed"]: float(run["adaptation"]["shift_distance"].mean()) for run in runs
-            if "shift_distance" in run["adaptation"]}
+    """{seed: the final test's shift less its noise floor (the raw shift for runs without a floor)} for the
+    runs that measured it."""
+    measured = {run["seed"]: shift_measures(run["adaptation"]) for run in runs
+                if "shift_train_latents" in run["adaptation"]}
+    return {seed: m["shift"] - m["floor"] if np.isfinite(m["floor"]) else m["shift"] for seed, m in measured.items()}
+
+
+def rounds_held(runs):
+    """The mean number of collection rounds a train task holds at the end of training, over `runs`: every task
+    has its first round at iteration 0, then --tasks-per-iter tasks get one each iteration. Long memory's
+    place on the dial."""
+    return float(np.mean([1 + run["config"]["iterations"] * run["config"]["tasks_per_iter"]
+                          / len(make_task_sets(run["env"])[0]) for run in runs]))
 
 
 def plot_memory_dial(groups, out):
@@ -555,7 +581,11 @@ def plot_memory_dial(groups, out):
         cells = {key: runs for key, runs in groups.items() if key[0] == env and not key[3] and key[2] != "short-all"
                  and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)}
         finite = [memory_rounds(key[2]) for key in cells if memory_rounds(key[2])]
-        all_at = 2 * max(finite)  # long ("all") to the right of the largest K
+        dialled_algos = {key[1] for key in cells if is_dial(key[2])}
+        all_at = {key[1]: rounds_held(runs) for key, runs in cells.items()  # per algorithm on the dial
+                  if key[2] == "long" and key[1] in dialled_algos}
+        if not all_at:  # no long runs yet: nothing to place "all" by
+            continue
         dialled = dial_seeds(cells)
         metric = "returns" if env == "cheetah" else "success"
         # success lies in [0, 1], its t interval need not
@@ -567,8 +597,8 @@ def plot_memory_dial(groups, out):
                   (shift_values, "shift (between-task spreads)", (0, None))]
         fig, axes = plt.subplots(1, len(panels), figsize=(13, 3.6), squeeze=False, layout="constrained")
         for ax, (values_of, ylabel, (bottom, top)) in zip(axes[0], panels):
-            for algo in sorted({key[1] for key in cells}):
-                points = sorted(((memory_rounds(key[2]) or all_at, key, runs) for key, runs in cells.items()
+            for algo in sorted(all_at):
+                points = sorted(((memory_rounds(key[2]) or all_at[algo], key, runs) for key, runs in cells.items()
                                  if key[1] == algo), key=lambda point: point[0])
                 xs, means, lows, highs = [], [], [], []
                 for x, key, runs in points:
@@ -584,11 +614,13 @@ def plot_memory_dial(groups, out):
                     continue
                 ax.plot(xs, means, marker="o", color=ALGO_COLOURS.get(algo, "tab:gray"), label=algo)
                 ax.fill_between(xs, lows, highs, color=ALGO_COLOURS.get(algo, "tab:gray"), alpha=0.15, linewidth=0)
-            ticks = sorted(set(finite)) + [all_at]
             ax.set_xscale("log", base=2)
-            ax.set_xticks(ticks, [str(k) for k in ticks[:-1]] + ["all"])
+            held_at = sorted(set(all_at.values()))  # "all": the rounds a task holds, per algorithm
+            ax.set_xticks(sorted(set(finite)) + held_at,
+                          [str(k) for k in sorted(set(finite))] + [""] * (len(held_at) - 1) + ["all"])
             ax.minorticks_off()
-            ax.set_xlabel("K: latest collection rounds in the inference window")
+            held = ", ".join(f"{algo} {x:.1f}" for algo, x in sorted(all_at.items()))
+            ax.set_xlabel(f"K: latest collection rounds in the inference window\n(all: the rounds a task holds, {held})")
             ax.set_ylabel(ylabel)
             ax.set_ylim(bottom, top)  # the band is cut where the quantity ends: success in [0, 1], shift >= 0
             ax.grid(alpha=0.3)
@@ -823,11 +855,17 @@ def per_run_table(env, members, episodes):
 # tasks, runs and the finding's episodes. Two cells are compared by the difference of their means: paired
 # by seed when both are runs of one algorithm (long and short runs of a seed share the initial networks
 # and the env seeds; only the seeds both cells have count), Welch's unpaired t test between algorithms,
-# with scipy's 95% t interval. One labelling rule:
-#   a claim of an effect ("a beats b") is supported when the interval excludes 0 in the claimed direction,
-#   contradicted when it excludes 0 in the other, else inconclusive;
+# with scipy's 95% t interval. One labelling rule (`label`):
+#   neither cell solves the task (mean success below SOLVED over the row's episodes): not applicable;
+#   a claim of an effect ("a beats b") whose interval lies inside +-margin: not reproduced (below the
+#   margin); else supported when the interval excludes 0 in the claimed direction, contradicted when it
+#   excludes 0 in the other, else inconclusive;
 #   a claim of no effect is supported when the interval lies inside +-margin, else contradicted when it
 #   excludes 0, else inconclusive.
+# Beside it: the p of the decision the label makes (a - b = 0, or the equivalence test against +-margin,
+# scaled so that p < 0.05 exactly when the 95% interval decides), Holm's step-down over the family of rows
+# with an interval, the exact sign-flip (paired) or permutation (Welch) p of a - b = 0, the seeds that
+# would decide an inconclusive row with 80% power, and the label on the other standard episode windows.
 CONFIDENCE = 0.95
 # The no-effect margins, declared before looking at the differences: a tenth of the success scale; a tenth
 # of the ant's 1.0 distance from start to goal; for the cheetah's return, 20 = 0.1 per step of the
@@ -838,6 +876,11 @@ LOWER_IS_BETTER = {"final_distance", "speed_error"}
 METRIC_NAMES = {"success": "success", "returns": "return", "final_distance": "final distance",
                 "latent_order": "latent order"}
 ALL_EPISODES, AFTER_THE_FIRST = (1, 2, 3, 4, 5), (2, 3, 4, 5)
+WINDOWS = ((1,), (2,), ALL_EPISODES, AFTER_THE_FIRST)  # the standard episode windows of the sensitivity column
+# Declared before looking at the rows: a cell solves the task when its mean success over the row's episodes
+# (latent order: episodes 1-5) is at least the success margin; two cells below it compare failures.
+SOLVED = 0.1
+POWER, SIMULATIONS = 0.8, 4000  # seeds to decide: the n at which 80% of simulated studies decide
 # The measured arms that depart from a default (RESULTS.md, "Where we differ"): oyster's posterior-heavy
 # context for PEARL, BOReL's 5 rollouts per task and iteration and its stale beliefs for VariBAD.
 POSTERIOR_ARM, FIVE_ROLLOUTS = "posterior_episodes=15 rl_episodes=0", "initial_rollouts=5 rollouts_per_task=5"
@@ -907,77 +950,172 @@ def difference_interval(a, b, paired):
     return float(np.mean(a) - np.mean(b)), float(interval.low), float(interval.high)
 
 
+def t_parts(a, b, paired):
+    """a - b, its standard error and degrees of freedom (paired t, or Welch-Satterthwaite), rows of draws
+    at once: a and b are [..., n]."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n_a, n_b = a.shape[-1], b.shape[-1]
+    if paired:
+        d = a - b
+        return d.mean(-1), d.std(-1, ddof=1) / np.sqrt(n_a), np.full(d.shape[:-1], n_a - 1.0)
+    v_a, v_b = a.var(-1, ddof=1) / n_a, b.var(-1, ddof=1) / n_b
+    df = (v_a + v_b) ** 2 / (v_a ** 2 / (n_a - 1) + v_b ** 2 / (n_b - 1))
+    return a.mean(-1) - b.mean(-1), np.sqrt(v_a + v_b), df
+
+
+def decision_p(a, b, paired, margin):
+    """(p of a - b = 0, two-sided; p of the equivalence test: twice the larger of the two one-sided p's
+    against -margin and +margin, 1 without a margin). Each is below 0.05 exactly when the 95% interval
+    excludes 0 / lies inside +-margin, the two decisions the label makes."""
+    difference, se, df = t_parts(a, b, paired)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zero = float(2 * stats.t.sf(abs(difference / se), df))
+        equivalence = float(min(1.0, 2 * max(stats.t.sf((difference + margin) / se, df),
+                                              stats.t.cdf((difference - margin) / se, df)))) if margin else 1.0
+    return zero, equivalence
+
+
+def exact_p(a, b, paired):
+    """The exact two-sided p of a - b = 0 over every relabelling: the 2^n sign flips of the paired
+    differences, or every split of the pooled values into cells of the observed sizes (Welch's rows)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if paired:
+        flips = np.array(list(itertools.product((1.0, -1.0), repeat=len(a))))
+        statistics, observed = np.abs(flips @ (a - b)) / len(a), abs(np.mean(a - b))
+    else:
+        pooled = np.concatenate([a, b])
+        in_a = np.zeros((math.comb(len(pooled), len(a)), len(pooled)), bool)
+        for row, chosen in enumerate(itertools.combinations(range(len(pooled)), len(a))):
+            in_a[row, list(chosen)] = True
+        statistics = np.abs(in_a @ pooled / len(a) - ~in_a @ pooled / len(b))
+        observed = abs(a.mean() - b.mean())
+    return float(np.mean(statistics >= observed - 1e-12))
+
+
 def label(low, high, claim, sign, margin):
     """The one rule (see above); `sign` is the claimed direction of a - b, `margin` the no-effect margin."""
+    inside = margin > 0 and -margin <= low and high <= margin
     if claim == "=":
-        if -margin <= low and high <= margin:
+        if inside:
             return "supported"
         return "contradicted" if low > 0 or high < 0 else "inconclusive"
+    if inside:
+        return "not reproduced (below the margin)"
     if sign * low > 0 and sign * high > 0:
         return "supported"
     return "contradicted" if low > 0 or high < 0 else "inconclusive"
 
 
 def seeds_to_decide(a, b, paired, claim, sign, margin, most=100):
-    """The number of seeds per cell at which an inconclusive verdict would be decided if the observed
-    difference and spread held: the smallest n whose interval, from samples of n with the observed means
-    and standard deviations (ddof 1), gets a label other than inconclusive; None beyond `most`."""
-    a, b = np.asarray(a), np.asarray(b)
-    for n in range(max(len(a), len(b)) + 1, most + 1):
-        pattern = np.linspace(-1, 1, n)
-        pattern = pattern / pattern.std(ddof=1)  # mean 0, sample std 1
-        if paired:
-            d = a - b
-            scaled_a, scaled_b = d.mean() + d.std(ddof=1) * pattern, np.zeros(n)
-        else:
-            scaled_a, scaled_b = a.mean() + a.std(ddof=1) * pattern, b.mean() + b.std(ddof=1) * pattern[::-1]
-        _, low, high = difference_interval(scaled_a, scaled_b, paired)
-        if label(low, high, claim, sign, margin) != "inconclusive":
-            return n
-    return None
+    """The seeds per cell at which an inconclusive row would be decided with POWER: the smallest n at which
+    that share of SIMULATIONS studies, seeds drawn from normals with the observed means and sample stds
+    (paired: of the differences), gets a label other than inconclusive; None beyond `most`. The draws are
+    fixed (seed 0) and the studies of n + 1 seeds extend those of n, so the answer is the same on every run."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    draws_a, draws_b = np.random.default_rng(0).standard_normal((2, SIMULATIONS, most))
+    n = np.arange(1, most + 1)
+
+    def mean_and_variance(mean, std, draws):  # of the first n draws of every study, for every n at once
+        values = mean + std * draws
+        means = np.cumsum(values, 1) / n
+        with np.errstate(divide="ignore", invalid="ignore"):  # n = 1 has no sample variance
+            return means, np.maximum(np.cumsum(values ** 2, 1) - n * means ** 2, 0) / (n - 1)  # >= 0: rounding
+
+    if paired:
+        d = a - b
+        difference, variance = mean_and_variance(d.mean(), d.std(ddof=1), draws_a)
+        se, df = np.sqrt(variance / n), n - 1.0
+    else:
+        (mean_a, var_a), (mean_b, var_b) = (mean_and_variance(x.mean(), x.std(ddof=1), draws)
+                                            for x, draws in ((a, draws_a), (b, draws_b)))
+        difference, v_a, v_b = mean_a - mean_b, var_a / n, var_b / n
+        se = np.sqrt(v_a + v_b)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            df = (v_a + v_b) ** 2 / ((v_a ** 2 + v_b ** 2) / (n - 1))
+    with np.errstate(invalid="ignore"):
+        half = stats.t.ppf(0.5 + CONFIDENCE / 2, df) * se
+        low, high = difference - half, difference + half
+        inside = (-margin <= low) & (high <= margin) if margin else False
+        decided = np.mean(inside | (low > 0) | (high < 0), axis=0)  # every label but inconclusive decides
+    later = [k for k in n[max(len(a), len(b)):] if decided[k - 1] >= POWER]
+    return int(later[0]) if later else None
+
+
+def success_level(runs_a, runs_b, env, episodes):
+    """The larger of the two cells' mean success over `episodes` (latent order: 1-5): below SOLVED, neither
+    solves the task."""
+    return max(float(np.mean(list(seed_values(runs, env, "success", episodes or ALL_EPISODES).values())))
+               for runs in (runs_a, runs_b))
+
+
+def comparison(runs_a, runs_b, paired, env, metric, episodes, claim):
+    """One comparison of two cells on `episodes`: the per-seed values, the interval, the label and what
+    stands beside it (see the rule above)."""
+    values_a, values_b = (seed_values(runs, env, metric, episodes) for runs in (runs_a, runs_b))
+    seeds_a = seeds_b = sorted(set(values_a) & set(values_b)) if paired else None
+    if not paired:
+        seeds_a, seeds_b = sorted(values_a), sorted(values_b)
+    a, b = [values_a[s] for s in seeds_a], [values_b[s] for s in seeds_b]
+    sign = -1 if metric in LOWER_IS_BETTER else 1  # "better" is lower for a distance
+    margin = MARGINS.get(metric, 0.0)
+    row = dict(a=a, b=b, seeds=(seeds_a, seeds_b), paired=paired, margin=margin, difference=None, low=None,
+               high=None, decide=None, p=None, exact=None)
+    if min(len(a), len(b)) < 2 or not np.all(np.isfinite(a + b)):
+        return dict(row, label="too few seeds" if min(len(a), len(b)) < 2 else "not finite")
+    difference, low, high = difference_interval(a, b, paired)
+    zero, equivalence = decision_p(a, b, paired, margin)
+    verdict = label(low, high, claim, sign, margin)
+    p = {"inconclusive": min(zero, equivalence), "not reproduced (below the margin)": equivalence}.get(
+        verdict, equivalence if claim == "=" and verdict == "supported" else zero)
+    row = dict(row, difference=difference, low=low, high=high, p=p, exact=exact_p(a, b, paired))
+    if success_level(runs_a, runs_b, env, episodes) < SOLVED:
+        return dict(row, label="not applicable (neither solves the task)")
+    return dict(row, label=verdict, decide=seeds_to_decide(a, b, paired, claim, sign, margin)
+                if verdict == "inconclusive" else None)
+
+
+def holm(rows):
+    """Holm's step-down at 5% over the rows with an interval (not the not-applicable ones): per row whether
+    its label's decision survives the family, None where there is no decision to keep."""
+    family = sorted((row["p"], i) for i, row in enumerate(rows)
+                    if row["p"] is not None and not row["label"].startswith("not applicable"))
+    survives, going = [None] * len(rows), True
+    for rank, (p, i) in enumerate(family):
+        going = going and p <= 0.05 / (len(family) - rank)
+        if rows[i]["label"] != "inconclusive":
+            survives[i] = going
+    return survives, len(family)
 
 
 def verdict_rows(groups):
-    """One row per (finding, env) whose two cells have runs: the per-seed values, a - b with its interval,
-    the test, the label and, where inconclusive, the seeds that would decide it. A comparison with fewer
-    than two seeds (or, paired, two shared seeds) or a non-finite value gets no interval and says so."""
+    """One row per (finding, env) whose two cells have runs: the comparison on the finding's episodes, the
+    labels on the other standard windows, and whether the row survives Holm's correction. A comparison
+    with fewer than two seeds (or, paired, two shared seeds) or a non-finite value gets no interval."""
     rows = []
     for finding, comparisons in FINDINGS:
         for env, metric, episodes, cell_a, cell_b, claim in comparisons:
             runs_a, runs_b = groups.get((env, *cell_a), []), groups.get((env, *cell_b), [])
             if not runs_a or not runs_b:
                 continue  # a comparison this store holds no runs for
-            values_a, values_b = (seed_values(runs, env, metric, episodes) for runs in (runs_a, runs_b))
             paired = cell_a[0] == cell_b[0]
-            seeds_a = seeds_b = sorted(set(values_a) & set(values_b)) if paired else None
-            if not paired:
-                seeds_a, seeds_b = sorted(values_a), sorted(values_b)
-            a, b = [values_a[s] for s in seeds_a], [values_b[s] for s in seeds_b]
-            sign = -1 if metric in LOWER_IS_BETTER else 1  # "better" is lower for a distance
-            margin = MARGINS.get(metric, 0.0)
-            row = dict(finding=finding, env=env, metric=metric, episodes=episodes, cell_a=cell_a, cell_b=cell_b,
-                       claim=claim, a=a, b=b, seeds=(seeds_a, seeds_b), paired=paired, margin=margin,
-                       difference=None, low=None, high=None, decide=None)
-            if min(len(a), len(b)) < 2 or not np.all(np.isfinite(a + b)):
-                rows.append(dict(row, label="too few seeds" if min(len(a), len(b)) < 2 else "not finite"))
-                continue
-            difference, low, high = difference_interval(a, b, paired)
-            verdict = label(low, high, claim, sign, margin)
-            rows.append(dict(row, difference=difference, low=low, high=high, label=verdict,
-                             decide=seeds_to_decide(a, b, paired, claim, sign, margin)
-                             if verdict == "inconclusive" else None))
-    return rows
+            windows = {window: comparison(runs_a, runs_b, paired, env, metric, window, claim)["label"]
+                       for window in WINDOWS if episodes and window != episodes}
+            rows.append(dict(comparison(runs_a, runs_b, paired, env, metric, episodes, claim), finding=finding, env=env,
+                             metric=metric, episodes=episodes, cell_a=cell_a, cell_b=cell_b, claim=claim,
+                             windows=windows))
+    survives, family = holm(rows)
+    return [dict(row, holm=kept, family=family) for row, kept in zip(rows, survives)]
 
 
 # The memory dial (last-K runs at the defaults, short = 1, long = all): K is a number, so the question is
 # how a value moves along K. Per seed, the least-squares slope of the value against log2 K over the dial's
-# points (all = twice the largest K), with the t interval over seeds; a claim of no effect is supported
-# when the interval lies within +-margin / d per doubling, d the dial's doublings (4 for K = 1..8 and all
-# at 16: the whole range moving by less than the margin). Across runs, whether the shift predicts
-# adaptation: Spearman's rank correlation of the two over every dial run of an algorithm, with the Fisher-z
-# interval (Bonett & Wright's standard error), the claim (negative: a larger shift, a worse adaptation)
-# labelled by the same rule. The paper's predictions: PEARL adapts worse and shifts more as K grows,
-# VariBAD's belief is robust to K.
+# points (all = the mean number of rounds a task holds at the end of training), with the t interval over
+# seeds, labelled by the rule above with the margin spread over the dial's doublings (per doubling: the
+# whole range moving by less than the margin). The shift is the final test's, less its noise floor where
+# the runs stored one. Whether the shift predicts adaptation: Spearman's rank correlation of the two over
+# each seed's runs of every K, with the t interval over seeds (the seeds are the independent units), the
+# claim (negative: a larger shift, a worse adaptation) labelled by the same rule. The paper's predictions:
+# PEARL adapts worse and shifts more as K grows, VariBAD's belief is robust to K.
 # The shift's margin across the dial's range, in between-task spreads (0: the test-time latent where training
 # put the task; about 1.4: as far off as another task), declared before any run of a K other than 1.
 SHIFT_MARGIN = 0.2
@@ -986,16 +1124,17 @@ DIAL_CLAIMS = {"pearl": {"adaptation": "<", "shift": ">"}, "varibad": {"adaptati
 
 def dial_points(groups, env, algo):
     """{seed: [(log2 K, adaptation, shift or NaN), ...]} of the dial runs of (env, algo) at the defaults, for
-    the seeds with a last-K run (a seed with short and long alone is the paper's comparison, not the dial)."""
+    the seeds with a last-K run (a seed with short and long alone is the paper's comparison, not the dial);
+    long sits at K = the rounds a task holds at the end of training."""
     cells = {key: runs for key, runs in groups.items() if key[:2] == (env, algo) and not key[3]
              and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)}
-    finite = [memory_rounds(key[2]) for key in cells if memory_rounds(key[2])]
-    if not any(is_dial(key[2]) for key in cells):
+    if not any(is_dial(key[2]) for key in cells) or not any(key[2] == "long" for key in cells):
         return {}
+    all_at = rounds_held(next(runs for key, runs in cells.items() if key[2] == "long"))
     metric = "returns" if env == "cheetah" else "success"
     points = defaultdict(list)
     for key, runs in cells.items():
-        x = float(np.log2(memory_rounds(key[2]) or 2 * max(finite)))
+        x = float(np.log2(memory_rounds(key[2]) or all_at))
         adaptation, shift = seed_values(runs, env, metric, ALL_EPISODES), shift_values(runs)
         for seed, value in adaptation.items():
             points[seed].append((x, value, shift.get(seed, np.nan)))
@@ -1018,14 +1157,6 @@ def slope_interval(points, column):
     return slopes, float(np.mean(list(slopes.values()))), float(interval.low), float(interval.high)
 
 
-def rank_correlation(xs, ys):
-    """Spearman's rho of xs and ys and its Fisher-z interval, se = sqrt((1 + rho^2 / 2) / (n - 3))."""
-    rho = float(stats.spearmanr(xs, ys).statistic)
-    se = np.sqrt((1 + rho ** 2 / 2) / (len(xs) - 3))
-    z, q = np.arctanh(np.clip(rho, -0.999999, 0.999999)), stats.norm.ppf(0.5 + CONFIDENCE / 2)
-    return rho, float(np.tanh(z - q * se)), float(np.tanh(z + q * se))
-
-
 def dial_rows(groups):
     """The dial's verdicts per (env, algo): adaptation against K, the shift against K, and the shift against
     adaptation across runs."""
@@ -1034,7 +1165,9 @@ def dial_rows(groups):
         points = dial_points(groups, env, algo)
         metric = "returns" if env == "cheetah" else "success"
         claims = DIAL_CLAIMS.get(algo, {"adaptation": "=", "shift": "="})
-        doublings = np.ptp([r[0] for rows_ in points.values() for r in rows_])  # 1 to all: 4 for K up to 8
+        doublings = np.ptp([r[0] for rows_ in points.values() for r in rows_])  # from K = 1 to all
+        floored = any("shift_floor_latents" in run["adaptation"] for key, runs in groups.items()
+                      if key[:2] == (env, algo) and not key[3] for run in runs)
         for what, column, margin in (("adaptation", 1, MARGINS[metric] / doublings),
                                      ("shift", 2, SHIFT_MARGIN / doublings)):
             found = slope_interval(points, column)
@@ -1044,13 +1177,21 @@ def dial_rows(groups):
                 rows.append(dict(env=env, algo=algo, what=f"{what} per doubling of K", claim=claims[what],
                                  values=list(slopes.values()), estimate=mean, low=low, high=high, margin=margin,
                                  label=label(low, high, "=" if claims[what] == "=" else ">", sign, margin),
-                                 test=f"slope per seed, t interval over seeds {','.join(map(str, slopes))}"))
-        pairs = [(r[2], r[1]) for rows_ in points.values() for r in rows_ if np.isfinite(r[2])]
-        if len(pairs) >= 5:  # pooled over K: a common trend along K alone also correlates them
-            rho, low, high = rank_correlation(*zip(*pairs))
-            rows.append(dict(env=env, algo=algo, what="shift against adaptation (Spearman, runs of every K)",
-                             claim="-", values=[], estimate=rho, low=low, high=high, margin=0.0,
-                             label=label(low, high, ">", -1, 0.0), test=f"{len(pairs)} runs, Fisher-z interval"))
+                                 test=f"slope per seed, t interval over seeds {','.join(map(str, slopes))}"
+                                 + (" (raw shift: no run stored a noise floor)" if what == "shift" and not floored
+                                    else "")))
+        rhos = {}  # per seed over its runs of every K: the seeds are the units, not the runs
+        for seed, rows_ in sorted(points.items()):
+            pairs = [(r[2], r[1]) for r in rows_ if np.isfinite(r[2])]
+            if len(pairs) >= 3:
+                rhos[seed] = float(stats.spearmanr(*zip(*pairs)).statistic)
+        if len(rhos) >= 2:
+            interval = stats.ttest_1samp(list(rhos.values()), 0.0).confidence_interval(CONFIDENCE)
+            low, high = float(interval.low), float(interval.high)
+            rows.append(dict(env=env, algo=algo, what="shift against adaptation (Spearman per seed)",
+                             claim="-", values=list(rhos.values()), estimate=float(np.mean(list(rhos.values()))),
+                             low=low, high=high, margin=0.0, label=label(low, high, ">", -1, 0.0),
+                             test=f"t interval over seeds {','.join(map(str, rhos))}"))
     return rows
 
 
@@ -1059,18 +1200,18 @@ def dial_table(groups):
     rows = dial_rows(groups)
     if not rows:
         return []
-    rule = ("The memory dial (last-K runs at the defaults; short is K = 1, long is all, placed at twice the "
-            "largest K): the metric over episodes 1-5 and the final test's representation shift (in between-task "
-            "spreads). "
-            "Per seed, the least-squares slope against log2 K, with the t interval over seeds; no effect means "
-            "within ±margin per doubling, the margin spread over the dial's doublings. The shift against "
-            "adaptation: Spearman's rho over the runs of every K, with its Fisher-z interval (pooled over K, so "
-            "a shared trend along K alone also makes it negative). The labels follow the rule of verdicts.md.")
+    rule = ("The memory dial (last-K runs at the defaults; short is K = 1, long is all, placed at the mean number "
+            "of collection rounds a task holds at the end of training): the metric over episodes 1-5 and the final "
+            "test's representation shift (in between-task spreads, less its noise floor where the runs stored "
+            "one). Per seed, the least-squares slope against log2 K, with the t interval over seeds; the margin, "
+            "spread over the dial's doublings, is per doubling. The shift against adaptation: Spearman's rho over "
+            "each seed's runs of every K, with the t interval over seeds. The labels follow the rule of "
+            "verdicts.md.")
     header = ["env", "algo", "quantity", "claim", "per seed", "estimate [95% CI]", "test", "verdict"]
     names = {"<": "falls", ">": "grows", "=": "no effect", "-": "negative"}
     table = []
     for row in rows:
-        claim = names[row["claim"]] + (f" (±{row['margin']:g})" if row["claim"] == "=" else "")
+        claim = names[row["claim"]] + (f" (±{row['margin']:.3g})" if row["margin"] else "")
         table.append([row["env"], row["algo"], row["what"], claim, " ".join(f"{v:+.3f}" for v in row["values"]) or "–",
                       f"{row['estimate']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]", row["test"],
                       f"**{row['label']}**"])
@@ -1092,43 +1233,84 @@ def compared_cells(cell_a, cell_b):
     return f"{algo_a} {memory_a} − {algo_b} {memory_b}{in_common}"
 
 
+def window_name(episodes):
+    return (f"ep {episodes[0]}" if len(episodes) == 1 else f"ep {episodes[0]}-{episodes[-1]}") if episodes \
+        else "final latents"
+
+
 def write_verdicts(groups, path):
-    """verdicts.md: the findings, the rule, and one table row per verdict_rows row (the README holds a copy)."""
+    """verdicts.md: the findings, the rule, and one table row per verdict_rows row (RESULTS.md holds a copy)."""
     def values(xs):
         return " ".join(f"{x:.3f}" for x in xs) or "–"
 
     header = ["finding", "env", "metric (episodes)", "a − b", "claim", "per-seed a", "per-seed b", "a − b [95% CI]",
-              "test", "verdict", "seeds to decide"]
-    rows = []
-    for row in verdict_rows(groups):
-        episodes = f"ep {row['episodes'][0]}" if len(row["episodes"]) == 1 else (
-            f"ep {row['episodes'][0]}-{row['episodes'][-1]}" if row["episodes"] else "final latents")
+              "test", "p", "exact p", "verdict", "Holm", "seeds to decide", "other windows"]
+    rows, verdicts = [], verdict_rows(groups)
+    for row in verdicts:
         better = "lower" if row["metric"] in LOWER_IS_BETTER else "higher"
         claim = (f"a better ({better})" if row["claim"] == ">" else f"no effect (±{row['margin']:g})")
         test = (f"paired, seeds {','.join(map(str, row['seeds'][0]))}" if row["paired"] else
                 f"Welch, seeds {','.join(map(str, row['seeds'][0]))} / {','.join(map(str, row['seeds'][1]))}")
         decide = "–" if row["label"] != "inconclusive" else (str(row["decide"]) if row["decide"] else "> 100")
-        rows.append([row["finding"].split(".")[0], row["env"], f"{METRIC_NAMES[row['metric']]} ({episodes})",
+        holm_kept = {None: "–", True: "survives", False: "does not survive"}[row["holm"]]
+        windows = "; ".join(f"{window_name(w)}: {SCORE_WORDS.get(verdict, verdict)}"
+                            for w, verdict in row["windows"].items()) or "–"
+        rows.append([row["finding"].split(".")[0], row["env"], f"{METRIC_NAMES[row['metric']]} ({window_name(row['episodes'])})",
                      compared_cells(row["cell_a"], row["cell_b"]), claim, values(row["a"]), values(row["b"]),
                      "–" if row["difference"] is None else
                      f"{row['difference']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]", test,
-                     f"**{row['label']}**", decide])
+                     "–" if row["p"] is None else f"{row['p']:.3g}", "–" if row["exact"] is None else f"{row['exact']:.3g}",
+                     f"**{row['label']}**", holm_kept, decide, windows])
+    family = verdicts[0]["family"] if verdicts else 0
     rule = ("A cell's value per seed is the metric's mean over the test tasks, the test runs and the episodes "
             "named (latent order: of the final latents). a − b is paired by seed within an algorithm (its long "
             "and short runs of a seed share the initial networks and the env seeds), Welch's unpaired t test "
-            f"between algorithms, with scipy's {CONFIDENCE:.0%} t interval. A claim of an effect is "
+            f"between algorithms, with scipy's {CONFIDENCE:.0%} t interval. When neither cell solves the task "
+            f"(mean success below {SOLVED:g} over the episodes named; latent order: over episodes 1-5, a threshold "
+            "declared before looking) the row is **not applicable (neither solves the task)**. A claim of an "
+            "effect whose interval lies inside ±margin is **not reproduced (below the margin)**; else it is "
             "**supported** when the interval excludes 0 in the claimed direction, **contradicted** when it "
-            "excludes 0 in the other, else **inconclusive**; a claim of no effect is **supported** when the "
-            "interval lies within ±margin, **contradicted** when it excludes 0, else **inconclusive**; with "
+            "excludes 0 in the other, else **inconclusive**. A claim of no effect is **supported** when the "
+            "interval lies inside ±margin, **contradicted** when it excludes 0, else **inconclusive**. With "
             "fewer than two seeds in a cell (paired: in common) there is no interval: **too few seeds** (with a "
-            "non-finite value: **not finite**). Seeds "
-            "to decide: the seeds per cell at which an inconclusive verdict would be decided if the observed "
-            "mean and sample std held.")
+            "non-finite value: **not finite**). p is the t test's p of the label's decision: of a − b = 0, or of "
+            "the equivalence test against ±margin (twice the larger one-sided p), so that p < 0.05 exactly when "
+            "the interval decides; for an inconclusive row, the smaller of the two. Holm: Holm's step-down at 5% "
+            f"over the {family} rows with an interval that apply; a decided label that does not survive is still "
+            "shown. Exact p: of a − b = 0 over every sign flip of the paired differences (with 5 seeds no "
+            "sign-flip p is below 2/32 = 0.0625, with 3 none below 0.25) or every split of the pooled values "
+            f"into the two cells (Welch's rows). Seeds to decide: the seeds per cell at which {POWER:.0%} of "
+            f"{SIMULATIONS} simulated studies would decide an inconclusive row, seeds drawn from normals with the "
+            "observed means and sample stds (paired: of the differences). Other windows: the label of the same "
+            "comparison on the other standard episode windows (the finding's own window, named first, is the one "
+            "declared).")
     text = "\n".join(["<!-- written by analyze.py from the run folders; regenerate, do not edit -->",
                       *[f"- {finding}" for finding, _ in FINDINGS], "", textwrap.fill(rule, 110), "",
                       *markdown_table(header, rows), ""])
     path.write_text(text, encoding="utf-8")
     log(f"wrote {path}")
+
+
+SCORECARD_ENVS = ("point", "cheetah", "ant")
+SCORE_WORDS = {"supported": "supported", "contradicted": "contradicted",
+               "not reproduced (below the margin)": "not reproduced",
+               "not applicable (neither solves the task)": "not applicable"}  # the rest: undecided
+
+
+def scorecard_lines(groups):
+    """The findings x envs in one word each: the label of the finding's first comparison on that env (the
+    paper's cells at the defaults), "–" where the paper makes no claim or the store has no runs."""
+    first = {}
+    for row in verdict_rows(groups):
+        first.setdefault((row["finding"], row["env"]), row["label"])
+    table = [[finding] + [SCORE_WORDS.get(first[(finding, env)], "undecided") if (finding, env) in first else "–"
+                          for env in SCORECARD_ENVS] for finding, _ in FINDINGS]
+    return markdown_table(["finding", *SCORECARD_ENVS], table)
+
+
+def write_scorecard(groups, path):
+    """scorecard.md: one word per finding and env, from the rows of verdicts.md (RESULTS.md holds a copy)."""
+    write_copied_table(scorecard_lines(groups), path)
 
 
 def write_copied_table(lines, path):
@@ -1283,7 +1465,29 @@ def study_tables(groups):
             header = ["algo", "K", "seed", f"{METRIC_NAMES[metric]} ep 1-5", "shift (between-task spreads)", "MMD²",
                       "CPU s"]
             tables[f"dial-{env}"] = markdown_table(header, rows)
+    shifts = shift_table({key: runs for key, runs in study.items() if runs and not is_oracle(key)})
+    if shifts:
+        tables["shift"] = shifts
     return tables
+
+
+def shift_table(study):
+    """Per group of the study seeds that measured the representation shift: the final test's shift, its noise
+    floor (two training-style draws; runs from before the second draw: –), the shift less the floor, and the
+    share of tasks whose test-time latent lies nearest their own training-style latent (chance 0.05)."""
+    rows = []
+    for key, runs in sorted(study.items(), key=lambda item: (ENV_NAMES.index(item[0][0]), item[0][1],
+                                                              dial_position(item[0][2]), item[0][3])):
+        measured = [shift_measures(run["adaptation"]) for run in runs if "shift_train_latents" in run["adaptation"]]
+        if not measured:
+            continue
+        floored = [m for m in measured if np.isfinite(m["floor"])]
+        rows.append([key[0], run_name(key), seeds(len(measured)), mean_and_spread([m["shift"] for m in measured], 3),
+                     mean_and_spread([m["floor"] for m in floored], 3) if floored else "–",
+                     mean_and_spread([m["shift"] - m["floor"] for m in floored], 3) if floored else "–",
+                     mean_and_spread([m["own"] for m in measured], 2)])
+    header = ["env", "run", "seeds", "shift", "noise floor", "shift − floor", "nearest own task"]
+    return markdown_table(header, rows) if rows else []
 
 
 def tuning_tables(groups):
@@ -1543,6 +1747,7 @@ def main(argv=None):
     plot_goal_paths(cells or groups, args.out)
     write_summary(groups, args.out / "summary.md")
     write_verdicts(groups, args.out / "verdicts.md")
+    write_scorecard(groups, args.out / "scorecard.md")
     write_dial_verdicts(groups, args.out / "dial.md")
     write_ant_study(groups, args.out / "ant_study.md")
     write_results_tables(groups, args.out / "tables.md")

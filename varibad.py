@@ -401,23 +401,21 @@ def adaptation_test(agent, test_envs, runs, num_episodes, device, generator=None
 def representation_shift(agent, buffer, args, purpose):
     """The paper's proposed mechanism, measured: do the beliefs the VAE was trained on differ from those it
     forms at test time? For each train task in SHIFT_TASKS, the belief after a stored rollout drawn from the
-    task's memory window (training-style, as the VAE draws them) against the belief after as many steps of
-    an adaptation rollout on it (test-time: from the prior belief, actions as the test takes them). A second,
-    independent training-style draw is the shift's noise floor. Own seeds: it never draws from the training
-    RNG."""
+    task's memory window (training-style, as the VAE draws them; a second draw is the noise floor) against
+    the belief after as many steps of an adaptation rollout on it (test-time: from the prior belief, actions
+    as the test takes them). Own seeds: it never draws from the training RNG."""
     shift_envs = make_shift_envs(args.env, args.seed, purpose)
     beliefs = []
     for stream in ("shift-agent", "shift-floor"):
         rng = np.random.default_rng(derive_seed(args.seed, purpose, stream=stream))
         stored = [buffer.sample_trajectories(task, 1, rng) for task in SHIFT_TASKS]
-        stored = as_tensors({k: np.concatenate([r[k] for r in stored]) for k in ("action", "reward", "next_obs")},
-                            args.device)
+        stored = as_tensors({k: np.concatenate([r[k] for r in stored]) for k in stored[0]}, args.device)
         beliefs.append(agent.encoder(stored["action"], stored["reward"], stored["next_obs"])[:, -1].cpu().numpy())
     generator = test_generator(args, purpose, "shift-agent")
     test = rollout(agent, shift_envs, args.episodes_per_task, args.device, deterministic=generator is None,
                    generator=generator)["next_belief"][:, -1]
-    (train_mu, train_logvar), (floor_mu, floor_logvar), (test_mu, test_logvar) = (
-        np.split(belief, 2, axis=-1) for belief in (*beliefs, test))
+    (train_mu, train_logvar), (floor_mu, floor_logvar), (test_mu, test_logvar) = (np.split(b, 2, axis=-1)
+                                                                                  for b in (*beliefs, test))
     return dict(shift_statistics(train_mu, np.exp(train_logvar), test_mu, np.exp(test_logvar)),
                 shift_floor_latents=floor_mu, shift_floor_variances=np.exp(floor_logvar))
 

@@ -78,6 +78,21 @@ def make_run(root, env, algo, memory, seed, success, returns, eval_rows=3, progr
     return folder
 
 
+
+def plant_shift(folder, shift, floor=None):
+    """Add the representation shift's stored latents to a run's adaptation.npz: training-style latents on a
+    unit circle (a spread between tasks of 1), test-time latents `shift` away from each in a dimension of
+    their own, and the second training-style draw `floor` away (None: a run from before that draw)."""
+    angles = np.linspace(0, 2 * np.pi, 20, endpoint=False)
+    train = np.stack([np.cos(angles), np.sin(angles), 0 * angles, 0 * angles, 0 * angles], 1)
+    extra = dict(shift_train_latents=train, shift_test_latents=train + shift * np.eye(5)[2])
+    if floor is not None:
+        extra["shift_floor_latents"] = train + floor * np.eye(5)[3]
+    with np.load(folder / "adaptation.npz") as data:
+        arrays = dict(data)
+    np.savez(folder / "adaptation.npz", **arrays, **extra)
+
+
 def build_runs(root):
     """2 seeds of point/pearl/long (success 0.2 and 0.4), point/varibad/short, one cheetah and one ant run."""
     make_run(root, "point", "pearl", "long", 0, success=0.2, returns=[1, 2, 3, 4, 5])
@@ -563,9 +578,103 @@ def test_oracle_runs_are_the_ceiling_and_stay_out_of_the_tsne(tmp_path, capsys, 
     (0.1, 0.3, ">", 1, "supported"), (-0.3, -0.1, ">", 1, "contradicted"), (-0.1, 0.3, ">", 1, "inconclusive"),
     (-0.3, -0.1, ">", -1, "supported"), (0.1, 0.3, ">", -1, "contradicted"),  # lower is better
     (-0.05, 0.08, "=", 1, "supported"), (0.02, 0.09, "=", 1, "supported"),  # inside the margin wins
-    (0.05, 0.3, "=", 1, "contradicted"), (-0.3, 0.05, "=", 1, "inconclusive")])
+    (0.05, 0.3, "=", 1, "contradicted"), (-0.3, 0.05, "=", 1, "inconclusive"),
+    (0.02, 0.09, ">", 1, "not reproduced (below the margin)"),  # an effect too small to matter, though it excludes 0
+    (-0.05, 0.08, ">", 1, "not reproduced (below the margin)"), (-0.09, -0.02, ">", -1, "not reproduced (below the margin)")])
 def test_one_labelling_rule(low, high, claim, sign, expected):
     assert analyze.label(low, high, claim, sign, margin=0.1) == expected
+
+
+def test_without_a_margin_an_effect_claim_is_never_below_it():
+    assert analyze.label(0.01, 0.02, ">", 1, margin=0.0) == "supported"
+
+
+@pytest.mark.filterwarnings("ignore:Precision loss")  # planted runs: equal values within a cell
+def test_an_effect_inside_the_margin_is_not_reproduced_and_two_failing_cells_are_not_applicable(tmp_path):
+    """Point PEARL short beats long by 0.01 on every seed: the interval lies inside +-0.1, so the paper's
+    effect is not there at the margin. VariBAD and PEARL both below SOLVED: their rows compare failures."""
+    for seed in range(4):
+        make_run(tmp_path / "failing", "point", "pearl", "long", seed, 0.04 + 0.01 * seed, [1] * 5)
+        make_run(tmp_path / "failing", "point", "pearl", "short", seed, 0.05 + 0.01 * seed + 0.001 * seed ** 2, [1] * 5)
+        make_run(tmp_path / "failing", "point", "varibad", "long", seed, 0.09 - 0.01 * seed, [1] * 5)
+    groups = analyze.group_runs(analyze.load_runs(tmp_path / "failing")[0])
+    rows = {(row["finding"][0], row["env"]): row for row in analyze.verdict_rows(groups)}
+    assert rows[("2", "point")]["label"] == "not applicable (neither solves the task)"  # success 0.04-0.09
+    assert rows[("2", "point")]["low"] is not None and rows[("2", "point")]["decide"] is None
+    for row in rows.values():
+        assert row["holm"] is None  # a not-applicable row is outside the family
+    for seed in range(4):
+        make_run(tmp_path / "solving", "point", "pearl", "long", seed, 0.44 + 0.01 * seed, [1] * 5)
+        make_run(tmp_path / "solving", "point", "pearl", "short", seed, 0.45 + 0.01 * seed + 0.001 * seed ** 2, [1] * 5)
+    groups = analyze.group_runs(analyze.load_runs(tmp_path / "solving")[0])
+    solving = next(row for row in analyze.verdict_rows(groups) if row["finding"][0] == "2")
+    assert solving["low"] > 0 and solving["high"] < 0.1  # the difference is real, and small
+    assert solving["label"] == "not reproduced (below the margin)"
+
+
+def test_the_shift_is_measured_against_its_noise_floor_and_its_tasks(tmp_path):
+    """From the stored latents: the shift in between-task spreads, the floor between two training-style
+    draws, and the share of tasks whose test-time latent lies nearest their own; a run from before the
+    second draw has no floor, and the dial then reads its raw shift."""
+    folder = make_run(tmp_path, "point", "pearl", "long", 0, 0.5, [1] * 5)
+    plant_shift(folder, 0.3, floor=0.1)
+    measured = analyze.shift_measures(analyze.load_run(folder)["adaptation"])
+    assert measured["shift"] == pytest.approx(0.3) and measured["floor"] == pytest.approx(0.1)
+    assert measured["own"] == 1.0
+    assert analyze.shift_values([analyze.load_run(folder)]) == {0: pytest.approx(0.2)}  # the shift less its floor
+    with np.load(folder / "adaptation.npz") as data:
+        arrays = dict(data)
+    arrays["shift_test_latents"] = np.roll(arrays["shift_train_latents"], 1, axis=0)  # each test latent on a neighbour
+    del arrays["shift_floor_latents"]
+    np.savez(folder / "adaptation.npz", **arrays)
+    measured = analyze.shift_measures(analyze.load_run(folder)["adaptation"])
+    assert measured["own"] == 0.0 and np.isnan(measured["floor"])
+    assert analyze.shift_values([analyze.load_run(folder)])[0] == pytest.approx(measured["shift"])
+
+
+@pytest.mark.filterwarnings("ignore:Precision loss")  # planted runs: equal values within a cell
+def test_each_row_names_its_label_on_the_other_episode_windows(tmp_path):
+    """Planted: PEARL short ahead of long in episode 2 only. Finding 2 (episodes 1-5) names the labels on
+    episodes 1, 2 and 2-5; finding 5 (episodes 2-5) on 1, 2 and 1-5."""
+    for seed in range(4):
+        make_run(tmp_path, "point", "pearl", "long", seed, 0.5, [1] * 5)
+        folder = make_run(tmp_path, "point", "pearl", "short", seed, 0.5, [1] * 5)
+        with np.load(folder / "adaptation.npz") as data:
+            arrays = dict(data)
+        arrays["success"] = arrays["success"].copy()
+        arrays["success"][..., 1] = 0.8 + 0.01 * seed  # episode 2
+        np.savez(folder / "adaptation.npz", **arrays)
+    rows = {row["finding"][0]: row for row in analyze.verdict_rows(analyze.group_runs(analyze.load_runs(tmp_path)[0]))}
+    assert list(rows["2"]["windows"]) == [(1,), (2,), (2, 3, 4, 5)]
+    assert rows["2"]["windows"][(2,)] == "supported"
+    assert rows["2"]["windows"][(1,)] == "not reproduced (below the margin)"  # equal in episode 1
+    assert list(rows["5"]["windows"]) == [(1,), (2,), (1, 2, 3, 4, 5)]
+
+
+def test_holm_keeps_a_decision_only_while_the_step_down_holds():
+    rows = [dict(p=0.001, label="supported"), dict(p=0.02, label="contradicted"), dict(p=0.04, label="supported"),
+            dict(p=0.3, label="inconclusive"), dict(p=None, label="too few seeds"),
+            dict(p=0.0001, label="not applicable (neither solves the task)")]
+    survives, family = analyze.holm(rows)
+    assert family == 4  # rows with an interval that apply
+    assert survives == [True, False, False, None, None, None]  # 0.02 > 0.05 / 3 stops the step-down
+
+
+def test_exact_p_over_sign_flips_and_splits():
+    assert analyze.exact_p([1, 2, 3, 4, 5], [0, 1, 2, 3, 4], paired=True) == pytest.approx(2 / 32)  # its floor
+    assert analyze.exact_p([1.0, 2.0, 3.0], [1.5, 1.0, 3.5], paired=True) == pytest.approx(1.0)  # mean 0
+    assert analyze.exact_p([4, 5, 6], [1, 2, 3], paired=False) == pytest.approx(2 / 20)  # C(6, 3) splits
+
+
+def test_decision_p_is_below_five_percent_exactly_when_the_interval_decides():
+    a, b = [0.50, 0.52, 0.55, 0.49], [0.40, 0.45, 0.41, 0.44]
+    for paired in (True, False):
+        difference, low, high = analyze.difference_interval(a, b, paired)
+        zero, equivalence = analyze.decision_p(a, b, paired, margin=0.1)
+        assert (zero < 0.05) == (low > 0 or high < 0)
+        for margin in (0.1, 0.2, 0.3):
+            _, equivalence = analyze.decision_p(a, b, paired, margin=margin)
+            assert (equivalence < 0.05) == (-margin <= low and high <= margin), (paired, margin)
 
 
 @pytest.mark.filterwarnings("ignore:Precision loss")  # the planted latents order the tasks identically in every run
@@ -616,7 +725,8 @@ def test_a_comparison_with_one_seed_says_too_few_seeds_instead_of_vanishing(tmp_
     analyze.write_verdicts(groups, tmp_path / "verdicts.md")
     text = (tmp_path / "verdicts.md").read_text(encoding="utf-8")
     assert "| 3 | point | success (ep 1-5) | varibad short − long | no effect (±0.1) | 0.800 | 0.900 | – | " \
-           "paired, seeds 0 | **too few seeds** | – |" in text
+           "paired, seeds 0 | – | – | **too few seeds** | – | – | ep 1: too few seeds; ep 2: too few seeds; " \
+           "ep 2-5: too few seeds |" in text
 
 def test_seeds_to_decide_grows_with_the_noise():
     a, b = [0.30, 0.50, 0.40], [0.25, 0.35, 0.45]
@@ -624,8 +734,20 @@ def test_seeds_to_decide_grows_with_the_noise():
     noisier = analyze.seeds_to_decide([0.1, 0.7, 0.4], [0.05, 0.55, 0.4], paired=False, claim=">", sign=1,
                                       margin=0.1, most=1000)
     assert few is not None and noisier is not None and 3 < few < noisier
+
+
+def test_seeds_to_decide_has_the_power_of_the_noncentral_t():
+    """Without a margin an effect claim is decided when the interval excludes 0: the simulated 80% matches
+    the noncentral t's power, and a row with no effect is never decided."""
+    from scipy import stats
+
+    d = np.array([0.05, 0.10, 0.02, 0.08, -0.01])
+    exact = next(n for n in range(6, 100) if stats.nct.sf(stats.t.ppf(0.975, n - 1), n - 1,
+                                                          d.mean() / (d.std(ddof=1) / np.sqrt(n))) >= 0.8)
+    simulated = analyze.seeds_to_decide(d, np.zeros(5), paired=True, claim=">", sign=1, margin=0.0)
+    assert abs(simulated - exact) <= 1
     assert analyze.seeds_to_decide([0.3, 0.31, 0.29], [0.3, 0.3, 0.3], paired=True, claim=">", sign=1,
-                                   margin=0.1, most=30) is None  # no effect: an effect claim stays undecided
+                                   margin=0.0, most=30) is None  # no effect and no margin: never decided
 
 
 def test_plan_takes_a_flag_an_older_run_lacks_as_its_default(tmp_path, capsys):
@@ -644,23 +766,22 @@ def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, mo
     their line styles follow K. The third panel is the representation shift, from the runs that measured it."""
     for seed in (0, 1):
         for k, (memory, success) in enumerate([("short", 0.3), ("last-2", 0.4), ("last-8", 0.5), ("long", 0.6)]):
-            folder = make_run(tmp_path / "runs", "point", "pearl", memory, seed, success + 0.02 * seed, [1] * 5)
+            folder = make_run(tmp_path / "runs", "point", "pearl", memory, seed, success + 0.02 * seed, [1] * 5,
+                              iterations=150, tasks_per_iter=5)
             if memory != "last-2":  # last-2: runs from before the measurement
-                with np.load(folder / "adaptation.npz") as data:
-                    arrays = dict(data)
-                np.savez(folder / "adaptation.npz", shift_distance=np.full(20, k + 0.1 * seed), **arrays)
+                plant_shift(folder, k + 0.1 * seed)
     for memory in ("short", "long"):  # seed 2 is not on the dial: its short and long runs stay off the figure
-        make_run(tmp_path / "runs", "point", "pearl", memory, 2, 0.95, [1] * 5)
+        make_run(tmp_path / "runs", "point", "pearl", memory, 2, 0.95, [1] * 5, iterations=150, tasks_per_iter=5)
     drawn = {}
     real_save = analyze.save
     monkeypatch.setattr(analyze, "save", lambda fig, path: drawn.setdefault(path.name, fig) and real_save(fig, path))
     assert analyze.main([str(tmp_path / "runs"), "--out", str(tmp_path / "figures")]) == 0
     assert "dial_point.png" in drawn and not any(name.startswith("arm_") for name in drawn)
     line = drawn["dial_point.png"].axes[0].lines[0]
-    assert list(line.get_xdata()) == [1, 2, 8, 16]  # long at twice the largest K
+    assert list(line.get_xdata()) == [1, 2, 8, 1 + 150 * 5 / 80]  # long at the rounds a task holds at the end
     np.testing.assert_allclose(line.get_ydata(), [0.31, 0.41, 0.51, 0.61])
     shift = drawn["dial_point.png"].axes[2].lines[0]
-    assert list(shift.get_xdata()) == [1, 8, 16]
+    assert list(shift.get_xdata()) == [1, 8, 1 + 150 * 5 / 80]
     np.testing.assert_allclose(shift.get_ydata(), [0.05, 2.05, 3.05])
     memories = ["long", "short", "last-8", "last-2"]
     styles = [analyze.style(("point", "pearl", m, ""), memories)["linestyle"] for m in ("last-2", "last-8")]
@@ -670,18 +791,21 @@ def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, mo
 @pytest.mark.filterwarnings("ignore:Precision loss")  # planted runs: nearly equal values within a seed
 def test_the_dial_verdicts_read_slopes_against_k_and_the_rank_correlation_of_shift_and_adaptation(tmp_path):
     """Planted: PEARL's success falls by 0.05 per doubling of K while its shift grows by 0.5; VariBAD's
-    success and shift stay flat. The slopes, their labels and the Spearman row follow."""
-    dial = [("short", 0), ("last-2", 1), ("last-4", 2), ("last-8", 3), ("long", 4)]  # log2 K (all = 16)
+    success and shift stay flat. Long memory sits at the rounds a task holds (PEARL: 1 + 150 * 5 / 80). The
+    slopes, their labels and the per-seed Spearman row follow; seed 1's last two points swap their success."""
+    held = np.log2(1 + 150 * 5 / 80)
+    dial = [("short", 0), ("last-2", 1), ("last-4", 2), ("last-8", 3), ("long", held)]
     for seed in (0, 1, 2):
         for memory, x in dial:
-            for algo, success, shift in (("pearl", 0.6 - 0.05 * x, 0.5 * x), ("varibad", 0.5, 0.2)):
-                success += 0.003 * seed * (x - 2) * (algo == "pearl") + 0.001 * seed
-                folder = make_run(tmp_path, "point", algo, memory, seed, success, [1] * 5)
-                with np.load(folder / "adaptation.npz") as data:
-                    arrays = dict(data)
-                np.savez(folder / "adaptation.npz", shift_distance=np.full(20, shift + 0.01 * seed), **arrays)
+            swapped = {3: held, held: 3}.get(x, x) if seed == 1 else x
+            for algo, success, shift in (("pearl", 0.6 - 0.05 * swapped, 0.5 * x), ("varibad", 0.5, 0.2)):
+                success += 0.001 * seed
+                iterations = 150 if algo == "pearl" else 200  # each script's point default
+                folder = make_run(tmp_path, "point", algo, memory, seed, success, [1] * 5, iterations=iterations,
+                                  tasks_per_iter=5)
+                plant_shift(folder, shift + 0.01 * seed)
     for memory, success in (("short", 0.1), ("long", 0.9)):  # seed 3: the paper's pair alone, not on the dial
-        make_run(tmp_path, "point", "pearl", memory, 3, success, [1] * 5)
+        make_run(tmp_path, "point", "pearl", memory, 3, success, [1] * 5, iterations=150, tasks_per_iter=5)
     runs, _ = analyze.load_runs(tmp_path)
     rows = {(row["algo"], row["what"]): row for row in analyze.dial_rows(analyze.group_runs(runs))}
     falls = rows[("pearl", "adaptation per doubling of K")]
@@ -689,8 +813,10 @@ def test_the_dial_verdicts_read_slopes_against_k_and_the_rank_correlation_of_shi
     assert falls["estimate"] == pytest.approx(-0.05, abs=0.004) and falls["label"] == "supported"
     grows = rows[("pearl", "shift per doubling of K")]
     assert grows["estimate"] == pytest.approx(0.5) and grows["label"] == "supported"
-    assert rows[("pearl", "shift against adaptation (Spearman, runs of every K)")]["estimate"] < -0.9
-    assert rows[("pearl", "shift against adaptation (Spearman, runs of every K)")]["label"] == "supported"
+    assert "no run stored a noise floor" in grows["test"]
+    spearman = rows[("pearl", "shift against adaptation (Spearman per seed)")]
+    assert spearman["values"] == pytest.approx([-1.0, -0.9, -1.0]) and spearman["label"] == "supported"
+    assert "seeds 0,1,2" in spearman["test"]
     flat = rows[("varibad", "adaptation per doubling of K")]
     assert flat["estimate"] == pytest.approx(0, abs=1e-9) and flat["label"] == "supported"
     assert rows[("varibad", "shift per doubling of K")]["label"] == "supported"

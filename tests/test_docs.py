@@ -1,5 +1,6 @@
-"""The documents agree with the store: the README's verdict table is figures/verdicts.md, RESULTS.md's dial
-table, ant study tables and every other table are figures/dial.md, figures/ant_study.md and the blocks of
+"""The documents agree with the store: RESULTS.md's scorecard and verdict table are figures/scorecard.md and
+figures/verdicts.md, the scorecard says what the verdict table says, RESULTS.md's dial table, ant study
+tables and every other table are figures/dial.md, figures/ant_study.md and the blocks of
 figures/tables.md (study seeds) and figures/tuning/tables.md (tuning seeds), and these files (with both
 summary.md and verdicts.md) are what analyze.py computes from results/ today."""
 
@@ -23,15 +24,42 @@ def store_groups(first, last):
 
 
 TABLE = re.compile(r"<!-- table (\S+): begin -->\n(.*?)<!-- table \1: end -->", re.S)
-BLOCK = re.compile(r"<!-- figures/verdicts.md: begin -->\n(.*?)<!-- figures/verdicts.md: end -->", re.S)
 
 
-def test_the_readme_verdict_table_is_figures_verdicts_md():
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    blocks = BLOCK.findall(readme)
-    assert len(blocks) == 1, "the README needs exactly one figures/verdicts.md block"
-    assert blocks[0] == (ROOT / "figures" / "verdicts.md").read_text(encoding="utf-8"), (
-        "the README's verdict table differs from figures/verdicts.md: paste the file between the markers")
+def pasted(name):
+    """The blocks of RESULTS.md between the begin and end markers of figures/<name>."""
+    return re.findall(rf"<!-- figures/{re.escape(name)}: begin -->\n(.*?)<!-- figures/{re.escape(name)}: end -->",
+                      (ROOT / "RESULTS.md").read_text(encoding="utf-8"), re.S)
+
+
+@pytest.mark.parametrize("name", ["verdicts.md", "scorecard.md"])
+def test_results_md_holds_the_verdict_table_and_the_scorecard(name):
+    assert pasted(name) == [(ROOT / "figures" / name).read_text(encoding="utf-8")], (
+        f"RESULTS.md needs figures/{name} once, pasted between its markers")
+
+
+def table_rows(name):
+    """The body rows of the markdown table in figures/<name>, as lists of stripped cells."""
+    lines = (ROOT / "figures" / name).read_text(encoding="utf-8").splitlines()
+    return [[cell.strip() for cell in line.strip().strip("|").split("|")] for line in lines
+            if line.startswith("| ") and line[2].isdigit()]
+
+
+def test_the_scorecard_says_what_the_verdict_table_says():
+    """Each scorecard cell is the label of the first row of its finding and env in verdicts.md, in one word."""
+    words = {"supported": "supported", "contradicted": "contradicted", "inconclusive": "undecided",
+             "too few seeds": "undecided", "not finite": "undecided",
+             "not reproduced (below the margin)": "not reproduced",
+             "not applicable (neither solves the task)": "not applicable"}
+    first = {}
+    for cells in table_rows("verdicts.md"):
+        verdict = next(cell for cell in cells if cell.startswith("**"))
+        first.setdefault((cells[0], cells[1]), words[verdict.strip("*")])
+    scorecard = table_rows("scorecard.md")
+    assert len(scorecard) == 7
+    for finding, *envs in scorecard:
+        for env, word in zip(("point", "cheetah", "ant"), envs):
+            assert word == first.get((finding.split(".")[0], env), "–"), (finding[:40], env)
 
 
 @pytest.mark.parametrize("name, write", [("dial.md", "write_dial_verdicts"), ("ant_study.md", "write_ant_study")])
@@ -49,7 +77,7 @@ def test_results_md_tables_are_what_the_store_gives(tmp_path, name, write):
 
 
 @pytest.mark.parametrize("name, write", [("verdicts.md", "write_verdicts"), ("summary.md", "write_summary"),
-                                         ("tables.md", "write_results_tables")])
+                                         ("tables.md", "write_results_tables"), ("scorecard.md", "write_scorecard")])
 @pytest.mark.parametrize("first, last, out", [(0, 4, "figures"), (100, 199, "figures/tuning")])
 def test_the_written_tables_are_what_the_store_gives(tmp_path, name, write, first, last, out):
     """analyze.py results --seeds 0-4 --out figures (and 100-199 --out figures/tuning), byte for byte."""

@@ -164,7 +164,8 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert result["latents"].shape == result["latent_variances"].shape == (tasks, runs, latent)
     shift_tasks = len(SHIFT_TASKS)  # the representation shift: per train task, and MMD^2 over them
     assert result["shift_tasks"].tolist() == list(SHIFT_TASKS)
-    for key in ("shift_train_latents", "shift_train_variances", "shift_test_latents", "shift_test_variances"):
+    for key in ("shift_train_latents", "shift_train_variances", "shift_test_latents", "shift_test_variances",
+                "shift_floor_latents", "shift_floor_variances"):
         assert result[key].shape == (shift_tasks, latent), key
     assert result["shift_distance"].shape == result["shift_distance_sd"].shape == (shift_tasks,)
     assert result["shift_mmd"].shape == ()
