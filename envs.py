@@ -104,6 +104,13 @@ class TaskMixin:
         region was reached at least once."""
         return {"success": np.asarray(steps["success"], np.float32).max(-1)}
 
+    def rng_state(self):
+        """The env's random state (reset noise and action-space draws), as a checkpoint stores it."""
+        return [self.np_random.bit_generator.state, self.action_space.np_random.bit_generator.state]
+
+    def set_rng_state(self, state):
+        self.np_random.bit_generator.state, self.action_space.np_random.bit_generator.state = state
+
     def tick(self):
         """Count a step; True when the horizon H is reached (a time limit, never a terminal state)."""
         self.elapsed_steps += 1

@@ -23,7 +23,6 @@ import os
 import shlex
 import signal
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -37,35 +36,44 @@ from buffers import MEMORY_MODES, MultiTaskBuffer, memory_rounds
 from envs import ENV_NAMES, SHIFT_TASKS, derive_seed, make_env, make_shift_envs, make_test_envs
 
 ALGO = "varibad"
-# Per-env defaults: a CPU-sized budget (see the README for the paper's budget).
-# checkpoint_every: 8-20 CPU-minutes of training between checkpoints.
+# Per-env defaults, a CPU-sized budget (RESULTS.md says how each was chosen; the README gives the paper's).
+# The ant refreshes the beliefs every 10 iterations: re-encoding a long memory's history (4.4 M transitions
+# at the end) costs more than an iteration.
 ENV_DEFAULTS = {
-    # point: BOReL's SAC discount 0.9 and entropy weight 0.01 (args_point_robot_sparse.py), chosen on tuning
-    # seeds (RESULTS.md, "Tuning runs")
-    "point": dict(iterations=200, gamma=0.9, alpha=0.01, autotune=False, rl_updates_per_iter=250,
-                  vae_updates_per_iter=25, tasks_per_iter=5, batch_size=128, refresh_every=1,
-                  eval_every=10, checkpoint_every=100, sample_test_actions=False),
-    "point-dense": dict(iterations=100, gamma=0.99, alpha=0.1, autotune=False, rl_updates_per_iter=250,
-                        vae_updates_per_iter=25, tasks_per_iter=5, batch_size=128, refresh_every=1,
-                        eval_every=10, checkpoint_every=100, sample_test_actions=False),
-    "cheetah": dict(iterations=60, gamma=0.99, alpha=0.2, autotune=False, rl_updates_per_iter=500,
-                    vae_updates_per_iter=25, tasks_per_iter=3, batch_size=128, refresh_every=1,
-                    eval_every=10, checkpoint_every=40, sample_test_actions=False),
-    # ant: PEARL's ant SAC (alpha 0.2, its alpha 1 at reward scale 5; 500 updates of 8 x 128 per 4,000 env
-    # steps) for about PEARL's 3.9 CPU-hours (11-12 CPU-s an iteration); beliefs refreshed every 10 iterations,
-    # as re-encoding a long memory's history (4.4 M transitions at the end) costs more than an iteration.
-    # The tests sample the actions: the policy's mean action stands still (RESULTS.md, "Ant-Semi-Circle")
-    "ant": dict(iterations=1100, gamma=0.99, alpha=0.2, autotune=False, rl_updates_per_iter=500,
-                vae_updates_per_iter=10, tasks_per_iter=10, batch_size=128, refresh_every=10,
-                eval_every=25, checkpoint_every=40, sample_test_actions=True),
+    "point": dict(iterations=200, gamma=0.9, alpha=0.01, rl_updates_per_iter=250, vae_updates_per_iter=25,
+                  tasks_per_iter=5, refresh_every=1, eval_every=10, checkpoint_every=100, sample_test_actions=False),
+    "point-dense": dict(iterations=100, gamma=0.99, alpha=0.1, rl_updates_per_iter=250, vae_updates_per_iter=25,
+                        tasks_per_iter=5, refresh_every=1, eval_every=10, checkpoint_every=100,
+                        sample_test_actions=False),
+    "cheetah": dict(iterations=60, gamma=0.99, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25,
+                    tasks_per_iter=3, refresh_every=1, eval_every=10, checkpoint_every=40, sample_test_actions=False),
+    "ant": dict(iterations=1100, gamma=0.99, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=10,
+                tasks_per_iter=10, refresh_every=10, eval_every=25, checkpoint_every=40,
+                sample_test_actions=True),  # the policy's mean action stands still
 }
 
 
 def parse_args(argv=None):
-    # allow_abbrev=False: a flag is spelled out, so analyze.py plan can tell which flags a command sets
+    """The parser, the run's settings (--help shows the chosen --env's defaults) and, for --resume and
+    --eval-only, the checkpoint whose recorded command line they re-parse."""
     p = argparse.ArgumentParser(prog=f"{ALGO}.py", description=__doc__, formatter_class=HelpFormatter,
-                                epilog=defaults_table(), allow_abbrev=False)
-    add_run_flags(p, memory="long")
+                                allow_abbrev=False)  # flags spelled out, so that analyze.py plan can match them
+    p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
+    p.add_argument("--memory", type=memory_mode, default="long", help=f"memory of the inference data: "
+                   f"{', '.join(MEMORY_MODES)} or last-K, the latest K collection rounds of a task (short = last-1)")
+    p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="run seed (tune on >= 100; study seeds 0-9)")
+    p.add_argument("--iterations", type=int_in(1, 10**7), help="training iterations")
+    p.add_argument("--out", default="runs", help="parent folder of the run folder")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped run from its checkpoint.pt")
+    p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test of a model.pt or "
+                   "checkpoint.pt, beside it or, with --out, as a new run folder")
+    p.add_argument("--eval-every", type=int_in(1, 10**7), help="iterations between periodic evaluations")
+    p.add_argument("--eval-runs", type=int_in(1, 200), default=1, help="runs per test task in a periodic evaluation")
+    p.add_argument("--eval-episodes", type=int_in(1, 100), default=5, help="episodes per test run")
+    p.add_argument("--final-runs", type=int_in(1, 200), default=10, help="runs per test task in the final test "
+                   "(paper: 40)")
+    p.add_argument("--sample-test-actions", action=argparse.BooleanOptionalAction,
+                   help="the tests act on actions sampled from the policy, not on its mean (BOReL's test)")
     # Model
     p.add_argument("--latent-dim", type=int_in(1, 256), default=5, help="size of the belief's mean and log variance")
     p.add_argument("--hidden", type=int_in(1, 4096), default=128, help="width of the SAC networks")
@@ -75,21 +83,20 @@ def parse_args(argv=None):
     p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor and alpha")
     p.add_argument("--critic-lr", type=positive_float, help="Adam learning rate of the critics (default: --lr)")
     p.add_argument("--vae-lr", type=positive_float, default=1e-3, help="Adam learning rate of encoder and decoder")
-    p.add_argument("--gamma", type=positive_float, help="discount (per-env default)")
+    p.add_argument("--gamma", type=positive_float, help="discount")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
-    p.add_argument("--alpha", type=positive_float, help="entropy temperature (per-env default)")
-    p.add_argument("--autotune", action=argparse.BooleanOptionalAction,
-                   help="learn alpha towards entropy -act_dim (per-env default)")
+    p.add_argument("--alpha", type=positive_float, help="entropy temperature")
+    p.add_argument("--autotune", action=argparse.BooleanOptionalAction, default=False,
+                   help="learn alpha towards entropy -act_dim")
     # The reconstruction term is a mean over decoded steps (as in BOReL). BOReL's point robot uses a KL
     # weight of 0.1; it adapted worse on a tuning seed, hence 0.01 (RESULTS.md, "Tuning runs").
     p.add_argument("--kl-weight", type=float, default=0.01, help="weight of KL(q_t || q_t-1) in the ELBO")
     p.add_argument("--elbo-terms", type=int_in(0, 10**5), default=20,
                    help="belief steps t decoded per rollout (0: all)")
-    p.add_argument("--stale-beliefs", action="store_true",
+    p.add_argument("--stale-beliefs", action=argparse.BooleanOptionalAction, default=False,
                    help="SAC uses the beliefs computed at collection time (BOReL) instead of refreshed ones")
-    p.add_argument("--refresh-every", type=int_in(1, 10**6),
-                   help="iterations between belief refreshes: a refresh re-encodes every stored rollout, so its "
-                        "cost grows with a long memory's history (per-env default)")
+    p.add_argument("--refresh-every", type=int_in(1, 10**6), help="iterations between belief refreshes (each "
+                   "re-encodes every stored rollout, a cost that grows with a long memory's history)")
     # Data collection and updates, per iteration
     p.add_argument("--episodes-per-task", type=int_in(1, 100), default=2, help="episodes of one BAMDP rollout")
     p.add_argument("--initial-rollouts", type=int_in(1, 1000), default=1,
@@ -97,15 +104,19 @@ def parse_args(argv=None):
     p.add_argument("--rollouts-per-task", type=int_in(1, 1000), default=1,
                    help="rollouts per sampled task and iteration (BOReL: 5)")
     p.add_argument("--tasks-per-iter", type=int_in(1, 1000),
-                   help="train tasks given new data per iteration (per-env default)")
-    p.add_argument("--rl-updates-per-iter", type=int_in(1, 10**6), help="SAC steps per iteration (per-env default)")
-    p.add_argument("--vae-updates-per-iter", type=int_in(1, 10**6), help="ELBO steps per iteration (per-env default)")
+                   help="train tasks given new data per iteration")
+    p.add_argument("--rl-updates-per-iter", type=int_in(1, 10**6), help="SAC steps per iteration")
+    p.add_argument("--vae-updates-per-iter", type=int_in(1, 10**6), help="ELBO steps per iteration")
     p.add_argument("--meta-batch", type=int_in(1, 1000), default=8, help="tasks per SAC step")
-    p.add_argument("--batch-size", type=int_in(1, 8192), help="RL transitions per task (per-env default)")
+    p.add_argument("--batch-size", type=int_in(1, 8192), default=128, help="RL transitions per task")
     p.add_argument("--vae-batch", type=int_in(1, 4096), default=16, help="rollouts per VAE step")
     p.add_argument("--buffer-capacity", type=int_in(1, 10**7), default=100_000, help="transitions per task (FIFO)")
-    add_evaluation_flags(p)
-    return p, finish_parsing(p, argv)
+    # The machine
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device")
+    p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (two are several times "
+                   "slower beside another busy process: tests/benchmark.py busy)")
+    p.add_argument("--checkpoint-every", type=int_in(1, 10**7), help="iterations between checkpoints (and the last)")
+    return resolve(p, argv)
 
 
 # ----------------------------------------------------------------------------- networks
@@ -370,21 +381,13 @@ def collect(agent, envs, tasks, buffer, num_rollouts, args, random_actions=False
 
 
 # ----------------------------------------------------------------------------- evaluation
-def test_generator(args, purpose, stream):
-    """None (the tests act on the policy's mean), or with --sample-test-actions the tests' own generator."""
-    if not args.sample_test_actions:
-        return None
-    return torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream=stream))
-
-
 @torch.no_grad()
-def adaptation_test(agent, test_envs, runs, num_episodes, device, generator=None):
-    """Meta-test: one rollout of `num_episodes` episodes from the prior belief, updated
-    every step and carried across all episodes. `test_envs` holds tasks x runs envs (task-major,
-    envs.make_test_envs). Actions are the policy's mean (BOReL's test), or with a `generator`
-    (--sample-test-actions) drawn from the policy with it."""
+def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, sample_actions=False):
+    """Meta-test: one rollout of `num_episodes` episodes from the prior belief, updated every step and carried
+    across all episodes. `test_envs` holds tasks x runs envs (task-major, envs.make_test_envs). Actions are
+    the policy's mean (BOReL's test), or with `sample_actions` (--sample-test-actions) drawn from it."""
     horizon = test_envs[0].max_episode_steps
-    data = rollout(agent, test_envs, num_episodes, device, deterministic=generator is None, generator=generator)
+    data = rollout(agent, test_envs, num_episodes, device, deterministic=not sample_actions, generator=generator)
     per_episode = {key: value.reshape(len(test_envs), num_episodes, horizon, *value.shape[2:])
                    for key, value in data.items()}  # [envs, episodes, H, ...]
     result = dict(test_envs[0].episode_metrics(per_episode), returns=per_episode["reward"].sum(2),
@@ -412,12 +415,14 @@ def representation_shift(agent, buffer, args, purpose):
         stored = as_tensors({k: np.concatenate([r[k] for r in stored]) for k in stored[0]}, args.device)
         beliefs.append(agent.encoder(stored["action"], stored["reward"], stored["next_obs"])[:, -1].cpu().numpy())
     generator = test_generator(args, purpose, "shift-agent")
-    test = rollout(agent, shift_envs, args.episodes_per_task, args.device, deterministic=generator is None,
+    test = rollout(agent, shift_envs, args.episodes_per_task, args.device, deterministic=not args.sample_test_actions,
                    generator=generator)["next_belief"][:, -1]
     (train_mu, train_logvar), (floor_mu, floor_logvar), (test_mu, test_logvar) = (np.split(b, 2, axis=-1)
                                                                                   for b in (*beliefs, test))
-    return dict(shift_statistics(train_mu, np.exp(train_logvar), test_mu, np.exp(test_logvar)),
-                shift_floor_latents=floor_mu, shift_floor_variances=np.exp(floor_logvar))
+    return {"shift_tasks": np.array(SHIFT_TASKS), "shift_train_latents": train_mu,
+            "shift_train_variances": np.exp(train_logvar), "shift_test_latents": test_mu,
+            "shift_test_variances": np.exp(test_logvar), "shift_floor_latents": floor_mu,
+            "shift_floor_variances": np.exp(floor_logvar)}  # analyze.py measures the shift from them
 
 
 def evaluate(agent, args, purpose, runs, buffer=None):
@@ -425,7 +430,7 @@ def evaluate(agent, args, purpose, runs, buffer=None):
     buffer the representation shift."""
     test_envs = make_test_envs(args.env, args.seed, purpose, runs)
     result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device,
-                             test_generator(args, purpose, "agent"))
+                             test_generator(args, purpose, "agent"), args.sample_test_actions)
     result["tasks"] = test_envs[0].test_tasks
     if buffer is not None:
         result.update(representation_shift(agent, buffer, args, purpose))
@@ -434,9 +439,10 @@ def evaluate(agent, args, purpose, runs, buffer=None):
 
 # ----------------------------------------------------------------------------- training loop
 def main(argv=None):
-    parser, args, checkpoint = read_arguments(argv)  # --resume and --eval-only: the recorded ones
+    parser, args, checkpoint = parse_args(argv)  # --resume and --eval-only: the recorded settings
+    torch.set_num_threads(args.threads)
     if args.eval_only:
-        return eval_only(parser, args, checkpoint, argv)
+        return eval_only(parser, args, checkpoint)
     torch.manual_seed(args.seed)  # the training RNGs; evaluation draws none (see adaptation_test)
     rng = np.random.default_rng(args.seed)
 
@@ -448,41 +454,44 @@ def main(argv=None):
     optimizers = make_optimizers(agent, args)
     buffer = MultiTaskBuffer(len(train_tasks), memory=args.memory, capacity=args.buffer_capacity)
     target_entropy = -float(act_dim)
-    trained = (agent, optimizers, buffer, rng, envs)  # what a checkpoint holds, with the counters in `loop`
-    loop = dict(iteration=0, checkpoint=0, env_steps=0, updates=0, vae_updates=0, rows=[])
-    with one_line_stops(lambda: resume_hint(loop, args), training=lambda: loop["iteration"] < args.iterations) as stop:
-        run_dir = start_run(parser, args, argv, checkpoint, loop, trained)
-        elapsed = run_clock(loop)
-        for iteration in range(loop["iteration"], args.iterations):
-            # BOReL: first a random-action rollout of every train task (VAE data), then a few tasks per iteration
-            if iteration == 0:
-                loop["env_steps"] += sum(collect(agent, envs, tasks, buffer, args.initial_rollouts, args, True)
-                                         for tasks in every_task_in_turn(len(train_tasks), len(envs)))
-            tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
-            loop["env_steps"] += collect(agent, envs, tasks, buffer, args.rollouts_per_task, args)
+    print("config:", " ".join(f"{key}={value}" for key, value in vars(args).items() if key != "command_line"))
 
+    state = dict(agent=agent, optimizers=optimizers, buffer=buffer, rng=rng, envs=envs)  # what a checkpoint holds
+    with Run(parser, args, checkpoint, state, env_steps=0, updates=0, vae_updates=0) as run:
+        for iteration in range(run.done, args.iterations):
+            # 1. Collect. BOReL: first random-action rollouts of every train task (VAE data), len(envs) at a
+            # time; then new rollouts of a few tasks per iteration (short memory forgets their old ones here)
+            if iteration == 0:
+                for first in range(0, len(train_tasks), len(envs)):
+                    tasks = list(range(first, min(first + len(envs), len(train_tasks))))
+                    run.counts["env_steps"] += collect(agent, envs, tasks, buffer, args.initial_rollouts, args, True)
+            tasks = rng.choice(len(train_tasks), size=args.tasks_per_iter, replace=False).tolist()
+            run.counts["env_steps"] += collect(agent, envs, tasks, buffer, args.rollouts_per_task, args)
+
+            # 2. Update: SAC on the stored beliefs, then the VAE (ELBO), then re-encode the stored beliefs
             losses = mean_losses([sac_update(agent, optimizers, buffer, args, rng, target_entropy)
                                   for _ in range(args.rl_updates_per_iter)])
             losses.update(mean_losses([vae_update(agent, optimizers["vae"], buffer, args, rng)
                                        for _ in range(args.vae_updates_per_iter)]))
             if not args.stale_beliefs and (iteration + 1) % args.refresh_every == 0:
                 refresh_beliefs(agent, buffer, args.device)
-            loop["updates"] += args.rl_updates_per_iter
-            loop["vae_updates"] += args.vae_updates_per_iter
-            row = dict(iteration=iteration, env_steps=loop["env_steps"], updates=loop["updates"], **elapsed(),
-                       vae_updates=loop["vae_updates"], **losses)
-            end_iteration(run_dir, loop, row, losses, trained, args, stop)  # evaluation, progress.csv, checkpoint
-        return finish_run(run_dir, args, agent, buffer)
+            run.counts["updates"] += args.rl_updates_per_iter
+            run.counts["vae_updates"] += args.vae_updates_per_iter
+            row = run.new_row(iteration, losses)  # stops the run if a loss or a weight is not finite
+
+            # 3. Evaluate on the test tasks every --eval-every iterations and after the last
+            if (iteration + 1) % args.eval_every == 0 or iteration == args.iterations - 1:
+                row.update(evaluation_columns(evaluate(agent, args, "eval", args.eval_runs, buffer), envs[0],
+                                              args.eval_episodes))
+
+            # 4. Log progress.csv and checkpoint when due
+            run.log(row)
+        return run.finish()
 
 
 # ----------------------------------------------------------------------------- settings checks
 def check_args(p, args):
-    """Resolve the per-env defaults and reject settings that would fail later, before any run folder exists."""
-    if args.final_runs is None:
-        args.final_runs = 10
-    for key, value in ENV_DEFAULTS[args.env].items():
-        if getattr(args, key) is None:
-            setattr(args, key, value)
+    """Reject settings that would fail later, before any run folder exists."""
     if args.critic_lr is None:  # recorded as the value used, so runs from before the flag match
         args.critic_lr = args.lr
     env = make_env(args.env)
@@ -499,29 +508,30 @@ def check_args(p, args):
 
 
 # ============================================================================= plumbing
-# Everything below is the same in pearl.py and varibad.py (tests/test_checkpoints.py checks it) and is
-# not part of the algorithm: argument types, run folders, files written atomically, checkpoints and
-# resume, Ctrl-C / SIGTERM, the progress log and --eval-only. A first reading can stop here.
-RESUME_FLAGS = ("resume", "threads", "device", "iterations")  # what --resume takes from the command line
-EVAL_ONLY_FLAGS = ("eval_only", "final_runs", "device", "threads", "out", "sample_test_actions")  # and --eval-only
+# Everything below is the same in pearl.py and varibad.py (tests/test_checkpoints.py checks it) and is not
+# part of the algorithm: argument types, the recorded command line, run folders, files written whole,
+# checkpoints and resume, Ctrl-C / SIGTERM, the progress log, the final test and --eval-only.
+OWN_FLAGS = {"--resume": ("--threads", "--device"),  # what each mode takes besides the recorded command line
+             "--eval-only": ("--final-runs", "--threads", "--device", "--out", "--sample-test-actions",
+                             "--no-sample-test-actions")}
 
 
 def int_in(low, high):
-    """An argparse type: an integer in [low, high]. The upper bounds keep a typo (1e10 rollouts, a width of
-    10^7) from passing the checks and then failing, after the run folder exists, in an allocation."""
+    """An argparse type: an integer in [low, high]; the bounds stop a typo before it fails in an allocation."""
     def parse(text):
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"must be an integer in [{low}, {high}], got {text}")
-        return value
+        if not text.lstrip("-").isdigit() or not low <= int(text) <= high:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{low}, {high}], got {text!r}")
+        return int(text)
     return parse
 
 
+def positive_float(text):
+    if not 0 < float(text) < math.inf:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return float(text)
+
+
 def memory_mode(text):
-    """An argparse type: a memory mode of buffers.py."""
     try:
         memory_rounds(text)
     except ValueError as error:
@@ -529,208 +539,104 @@ def memory_mode(text):
     return text
 
 
-def positive_float(text):
-    value = float(text)
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
-    """--help shows every default (0 too); the per-env ones (default None) are in the table at the end."""
-
-    def _get_help_string(self, action):
-        if action.default is None or action.default is False or action.default is argparse.SUPPRESS:
-            return action.help
-        return f"{action.help} (default: {action.default})"
+    def _get_help_string(self, action):  # every default, the chosen --env's included
+        shown = action.default not in (None, argparse.SUPPRESS)
+        return f"{action.help} (default: {action.default})" if shown else action.help
 
 
-def defaults_table():
-    keys = list(next(iter(ENV_DEFAULTS.values())))
-    rows = [["env"] + keys] + [[env] + [values[k] for k in keys] for env, values in ENV_DEFAULTS.items()]
-    widths = [max(len(str(row[i])) for row in rows) + 2 for i in range(len(keys) + 1)]
-    return "per-env defaults (used where the flag is not given):\n" + "\n".join(
-        "  " + "".join(str(cell).ljust(width) for cell, width in zip(row, widths)) for row in rows)
-
-
-def add_run_flags(p, memory):
-    """The flags every run takes: what to train, where it writes, and how it stops and resumes."""
-    p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
-    p.add_argument("--memory", type=memory_mode, default=memory, help=f"memory of the inference data: "
-                   f"{', '.join(MEMORY_MODES)} or last-K, the latest K collection rounds of a task (short = last-1)")
-    p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="run seed (tune on >= 100; study seeds 0-4)")
-    p.add_argument("--iterations", type=int_in(1, 10**7), help="training iterations (per-env default)")
-    p.add_argument("--device", choices=("cpu", "cuda", "auto"), default="cpu", help="torch device")
-    p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (two are several times "
-                   "slower beside another busy process: tests/benchmark.py busy)")
-    p.add_argument("--out", default="runs", help="parent folder of the run folder")
-    p.add_argument("--checkpoint-every", type=int_in(1, 10**7),
-                   help="iterations between checkpoints, also written at the end (per-env default: 8-20 CPU-minutes)")
-    p.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its checkpoint.pt; takes only --threads, "
-                   "--device and a larger --iterations (to extend a finished run)")
-    p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test of a model.pt or "
-                   "checkpoint.pt, next to it or, with --out, as a new run folder")
-
-
-def add_evaluation_flags(p):
-    p.add_argument("--eval-every", type=int_in(1, 10**7),
-                   help="iterations between periodic evaluations (per-env default)")
-    p.add_argument("--eval-runs", type=int_in(1, 200), default=1, help="runs per test task in a periodic evaluation")
-    p.add_argument("--eval-episodes", type=int_in(1, 100), default=5, help="episodes per test run")
-    p.add_argument("--final-runs", type=int_in(1, 200), help="runs per test task in the final test (default 10, "
-                   "paper 40; with --eval-only the checkpoint's)")
-    p.add_argument("--sample-test-actions", action=argparse.BooleanOptionalAction, help="the tests act on actions "
-                   "sampled from the policy, not on its mean (oyster's and BOReL's tests: the mean; per-env default); "
-                   "with --eval-only, so does the retest")
-
-
-def finish_parsing(p, argv):
-    """A new run resolves and checks its settings (check_args). --resume and --eval-only use the recorded
-    settings: they get only the flags they take (RESUME_FLAGS, EVAL_ONLY_FLAGS), None where not given."""
-    args = p.parse_args(argv)
-    if args.resume and args.eval_only:
+def resolve(p, argv):
+    """A new run parses argv over the chosen --env's defaults. --resume RUN_DIR and --eval-only PATH re-parse
+    the command line the run recorded, with the few flags they take after it (argparse keeps the last one)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    for flag in ("--env", "--resume", "--eval-only"):
+        early.add_argument(flag)
+    first, checkpoint = early.parse_known_args(argv)[0], None
+    if first.resume and first.eval_only:
         p.error("--resume and --eval-only exclude each other")
-    if args.resume or args.eval_only:
-        allowed = RESUME_FLAGS if args.resume else EVAL_ONLY_FLAGS
-        defaults = {action.dest: action.default for action in p._actions}
-        p.set_defaults(**dict.fromkeys(vars(args), None))  # a second parse tells which flags were given
-        given = p.parse_args(argv)
-        p.set_defaults(**defaults)
-        refused = ["--" + key.replace("_", "-") for key, value in vars(given).items()
-                   if value is not None and key not in allowed]
+    mode = "--resume" if first.resume else "--eval-only" if first.eval_only else None
+    if mode:
+        given = [arg.split("=")[0] for arg in argv if arg.startswith("--")]
+        refused = [flag for flag in given if flag not in (mode, *OWN_FLAGS[mode])]
         if refused:
-            p.error(f"{'--resume' if args.resume else '--eval-only'} uses the recorded settings; {', '.join(refused)} "
-                    f"would be ignored (it takes only {', '.join('--' + f.replace('_', '-') for f in allowed[1:])})")
-        given.threads, given.device = args.threads, args.device
-        args = given
-    else:
-        check_args(p, args)
-    if args.device == "auto":
-        args.device = "cuda" if torch.cuda.is_available() else "cpu"
+            p.error(f"{mode} uses the recorded settings; {', '.join(refused)} would be ignored "
+                    f"(it takes only {', '.join(OWN_FLAGS[mode])})")
+        path = Path(first.resume) / "checkpoint.pt" if first.resume else Path(first.eval_only)
+        if not path.is_file():
+            p.error(f"{mode}: {path} " + ("is not a file" if path.exists() else "does not exist") +
+                    (" (a run stopped before its first checkpoint starts again)" if first.resume else ""))
+        try:  # weights_only: tensors and plain data only, so opening a file cannot run code
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
+            p.error(f"{mode}: {path} is not a readable checkpoint (torch.load failed: {type(error).__name__})")
+        if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == ALGO and "model" in checkpoint
+                and isinstance(checkpoint.get("command_line"), list)):
+            p.error(f"{mode}: {path} is not a {ALGO}.py checkpoint of this version (older ones: use their code)")
+        argv = checkpoint["command_line"] + argv
+        first = early.parse_known_args(argv)[0]
+    p.set_defaults(**ENV_DEFAULTS.get(first.env or p.get_default("env"), {}))
+    args = p.parse_args(argv)
+    check_args(p, args)
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda requested but CUDA is not available")
-    return args
+    if mode == "--eval-only" and "--out" not in given:
+        args.out = None  # the retest goes beside PATH
+    if mode == "--resume" and (path.parent / "model.pt").exists():
+        p.error(f"--resume: {path.parent} is finished (its final test and model.pt are written)")
+    args.command_line = recorded_command_line(p, args)
+    return p, args, checkpoint
 
 
-# Flags added after the first checkpointed runs: a config from before lacks them. The value its run had
-# (None: the flag's default, resolved by check_args; the ant's test sampled no actions before the flag;
-# refresh_every is varibad.py's).
-ADDED_LATER = dict(critic_lr=None, hidden_layers=None, sample_test_actions=False, refresh_every=1)
-
-
-def checked_config(p, config, source):
-    """A config read from a file, checked as the command line would be: the parser's own types, bounds and
-    choices for every value, then check_args."""
-    actions = [action for action in p._actions if action.dest != "help"]
-    missing = [action.dest for action in actions if action.dest not in config and action.default is not None
-               and action.dest not in ADDED_LATER]
-    if missing:
-        p.error(f"{source}: the recorded config lacks {', '.join(missing)}")
-    values = {action.dest: config.get(action.dest, action.default) for action in actions}
-    values.update({key: value for key, value in ADDED_LATER.items()
-                   if key in values and key not in config and value is not None})
-    for action in actions:
-        value = values[action.dest]
-        if value is None and action.default is None:
-            continue
-        try:
-            ok = isinstance(value, bool) == (action.nargs == 0)  # flags without a value hold booleans, others never
-            ok = ok and (action.type is None or action.type(str(value)) == value)
-            ok = ok and (action.type is not None or action.nargs == 0 or isinstance(value, str))
-            ok = ok and (action.choices is None or value in action.choices)
-        except (argparse.ArgumentTypeError, ValueError):
-            ok = False
-        if not ok:
-            flag = "--" + action.dest.replace("_", "-")
-            p.error(f"{source}: the recorded {action.dest} = {value!r} is not a value {flag} takes")
-    args = argparse.Namespace(**values)
-    check_args(p, args)
-    return args
-
-
-def recorded_run(p, args):
-    """--resume RUN_DIR / --eval-only PATH: the run's recorded config (with the flags given now) and its checkpoint."""
-    flag = "--resume" if args.resume else "--eval-only"
-    path = Path(args.resume) / "checkpoint.pt" if args.resume else Path(args.eval_only)
-    try:
-        found = path.is_file()
-    except OSError as error:  # e.g. a name longer than the OS allows
-        p.error(f"{flag}: {path} is not usable ({error.strerror})")
-    if not found:
-        p.error(f"{flag}: {path} does not exist" + (" (a run stopped before its first checkpoint starts again)"
-                                                     if args.resume else ""))
-    try:  # weights_only: tensors and plain data only, so opening a file cannot run code
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
-        p.error(f"{flag}: {path} is not a readable checkpoint (torch.load failed: {type(error).__name__})")
-    needed = ("config", "model") + (("optimizers", "buffer", "rng", "loop") if args.resume else ())
-    if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == ALGO and all(k in checkpoint for k in needed)
-            and isinstance(checkpoint["config"], dict)):
-        p.error(f"{flag}: {path} is not a {ALGO}.py checkpoint (a dict with algo, {', '.join(needed)})")
-    saved = checked_config(p, checkpoint["config"], path)
-    saved.threads, saved.device = args.threads, args.device
-    if args.eval_only:
-        saved.eval_only, saved.out, saved.final_runs = args.eval_only, args.out, args.final_runs or saved.final_runs
-        if args.sample_test_actions is not None:
-            saved.sample_test_actions = args.sample_test_actions
-        return saved, checkpoint
-    done = checkpoint["loop"].get("iteration") if isinstance(checkpoint["loop"], dict) else None
-    if not isinstance(done, int):
-        p.error(f"--resume: {path} holds no iteration count")
-    if (args.iterations or saved.iterations) < saved.iterations:
-        p.error(f"--resume: --iterations {args.iterations} is below the run's {saved.iterations}; "
-                "a run can only be extended")
-    saved.iterations, saved.resume = args.iterations or saved.iterations, args.resume
-    if (path.parent / "adaptation.npz").exists() and saved.iterations <= done:
-        p.error(f"--resume: {path.parent} is finished ({done} iterations and its final test); "
-                f"--iterations M > {done} extends it")
-    return saved, checkpoint
+def recorded_command_line(p, args):
+    """Every flag with its resolved value (a run is its command line), less --resume and --eval-only."""
+    line = []
+    for action in p._actions:
+        value = getattr(args, action.dest, None)
+        if action.option_strings and value is not None and action.dest not in ("resume", "eval_only"):
+            if isinstance(action, argparse.BooleanOptionalAction):
+                line.append(action.option_strings[0 if value else 1])
+            else:
+                line += [action.option_strings[0], str(value)]
+    return line
 
 
 def make_run_dir(p, args):
-    """A new folder <out>/<env>__<algo>__<memory>__s<seed>__<unix time>; never an existing one."""
-    out = Path(args.out)
+    """A new folder <out>/<env>__<algo>__<memory>__s<seed>__<unix time>, never an existing one."""
+    out, stamp = Path(args.out), int(time.time())
     try:
         if out.is_symlink() and not out.exists():
             p.error(f"--out {out} is a dangling symlink")
         if out.exists() and not out.is_dir():
             p.error(f"--out {out} exists and is not a directory")
-        stamp = int(time.time())
         out.mkdir(parents=True, exist_ok=True)
-        while True:
-            run_dir = out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}"
-            try:
-                run_dir.mkdir()  # never reuse a folder: another run's results stay intact
-                return run_dir
-            except FileExistsError:
-                stamp += 1
+        while (out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}").exists():
+            stamp += 1
+        run_dir = out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}"
+        run_dir.mkdir()
     except OSError as error:
         p.error(f"--out {out} is not writable ({error.strerror or error})")
+    write_atomically(run_dir / "config.json", run_config(args))
+    return run_dir
 
 
-def run_config(args, argv):
-    """What config.json records: every setting, the library versions and the command line."""
-    command_line = sys.argv[1:] if argv is None else list(argv)  # analyze.py plan matches runs by their settings
+def run_config(args):
+    """config.json: every setting, the library versions and the resolved command line."""
     versions = {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
                 "mujoco": importlib.metadata.version("mujoco"), "python": sys.version.split()[0]}
-    return json.dumps(dict(vars(args), algo=ALGO, versions=versions, command_line=command_line), indent=2).encode()
+    return json.dumps(dict(vars(args), algo=ALGO, versions=versions), indent=2).encode()
 
 
-class WriteError(Exception):
-    """A file could not be written (a full disk, a read-only folder): the run ends with one line."""
+class Stop(Exception):
+    """A signal or a failed write: the run ends with one line and exit code 128 + the signal, or 1."""
 
-
-class Interrupted(Exception):
-    """Raised by the SIGINT / SIGTERM handler, so that the run ends with one line instead of a traceback."""
-
-    def __init__(self, signum):
-        super().__init__(f"interrupted by {signal.Signals(signum).name}")
-        self.exit_code = 128 + signum  # 130 for Ctrl-C, 143 for SIGTERM (what Slurm sends)
+    def __init__(self, message, exit_code):
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 def write_atomically(path, data):
-    """Write bytes to a temporary file beside `path`, then rename it over `path`: a kill or a full disk
-    leaves the old file or the new one, never a truncated one."""
+    """A temporary file beside `path`, renamed over it: a kill or a full disk leaves the old file or the new."""
     temp = path.with_name(f".{path.name}.tmp")
     try:
         with open(temp, "wb") as file:
@@ -743,7 +649,7 @@ def write_atomically(path, data):
             temp.unlink()
         if isinstance(error, OSError):
             reason = "no space left on the device" if error.errno in (errno.ENOSPC, errno.EDQUOT) else error.strerror
-            raise WriteError(f"error: {reason} writing {path}") from None
+            raise Stop(f"error: {reason} writing {path}", 1) from None
         raise
 
 
@@ -753,86 +659,125 @@ def torch_bytes(obj):
     return buffer.getbuffer()
 
 
-@contextlib.contextmanager
-def one_line_stops(where, training=None):
-    """Ctrl-C, SIGTERM and a failed write end the program with one line, the message and then where(): how
-    far it got and how to go on; exit 130 / 143 for the signals, 1 for the write. While training() is true
-    the first signal is only noted in the dict this yields: end_iteration then ends the run after the
-    iteration, with a checkpoint of it, so that a stop loses no training; a second signal ends it at once."""
-    stop = {"signum": None}
+class Run:
+    """A training run: its folder, counters, progress rows, clocks and the stop a signal asks for. `state`
+    holds what a checkpoint saves besides them: agent, optimizers, buffer, rng (numpy) and the envs."""
 
-    def on_signal(signum, frame):
-        if stop["signum"] is None and training is not None and training():
-            stop["signum"] = signum
-            print(f"{signal.Signals(signum).name}: stopping after this iteration, with a checkpoint "
-                  "(a second signal stops at once)", file=sys.stderr, flush=True)
-            return
-        raise Interrupted(signum)
-    previous = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield stop
-    except (Interrupted, WriteError) as error:
-        print(f"{error}; {where()}", file=sys.stderr, flush=True)
-        raise SystemExit(getattr(error, "exit_code", 1)) from None
-    finally:
-        for signum, handler in previous.items():
+    def __init__(self, p, args, checkpoint, state, **counts):
+        self.p, self.args, self.checkpoint, self.state, self.counts = p, args, checkpoint, state, counts
+        self.rows, self.done, self.saved, self.signum = [], 0, 0, None
+
+    def __enter__(self):
+        self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
+        if self.checkpoint is None:
+            self.dir = make_run_dir(self.p, self.args)
+        else:
+            self.dir = Path(self.args.resume)
+            self.restore(self.checkpoint)
+        last = self.rows[-1] if self.rows else {}  # a resumed run's clocks go on from its last row
+        self.clocks = time.time() - last.get("wall_time_s", 0.0), time.process_time() - last.get("cpu_time_s", 0.0)
+        return self
+
+    def __exit__(self, kind, error, traceback):
+        for signum, handler in self.handlers.items():
             signal.signal(signum, handler)
+        if isinstance(error, Stop):  # one line: the reason, how far the run got and how to go on
+            print(f"{error}; {self.hint()}", file=sys.stderr, flush=True)
+            raise SystemExit(error.exit_code) from None
 
+    def on_signal(self, signum, frame):
+        """While training, the first signal asks for a stop after the iteration, with a checkpoint of it."""
+        if self.signum is not None or self.done >= self.args.iterations:
+            raise Stop(f"interrupted by {signal.Signals(signum).name}", 128 + signum)
+        self.signum = signum
+        print(f"{signal.Signals(signum).name}: stopping after this iteration, with a checkpoint "
+              "(a second signal stops at once)", file=sys.stderr, flush=True)
 
-def start_run(p, args, argv, checkpoint, loop, trained):
-    """The run folder: a new one with its config.json, or for --resume the run's own, with the training state
-    and the loop counters restored from checkpoint.pt and progress.csv cut back to the checkpoint's rows
-    (the rows after it are redone, not duplicated). A finished run that is extended keeps its final test as
-    adaptation_iter<N>.npz (and model_iter<N>.pt)."""
-    if checkpoint is None:
-        loop["run_dir"] = str(make_run_dir(p, args))
-        write_atomically(Path(loop["run_dir"]) / "config.json", run_config(args, argv))
-        return Path(loop["run_dir"])
-    run_dir, (agent, optimizers, buffer, rng, envs) = Path(args.resume), trained
-    try:
-        agent.load_state_dict(checkpoint["model"])
-        for name, optimizer in optimizers.items():
-            optimizer.load_state_dict(checkpoint["optimizers"][name])
-        buffer.load_state_dict({key: value.numpy() for key, value in checkpoint["buffer"].items()})
-        rng.bit_generator.state = checkpoint["rng"]["numpy"]
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        if args.device == "cuda":
-            torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
-        for env, (env_state, space_state) in zip(envs, checkpoint["rng"]["envs"], strict=True):
-            env.np_random.bit_generator.state, env.action_space.np_random.bit_generator.state = env_state, space_state
-        loop.update(checkpoint["loop"], run_dir=str(run_dir))
-    except (KeyError, TypeError, ValueError, RuntimeError) as error:
-        p.error(f"--resume: {run_dir / 'checkpoint.pt'} does not fit the run built from its config "
-                f"({type(error).__name__})")
-    config = json.loads(run_config(args, argv))
-    with contextlib.suppress(OSError, ValueError):  # keep the first command line; record the new settings
-        config["command_line"] = json.loads((run_dir / "config.json").read_text())["command_line"]
-    write_atomically(run_dir / "config.json", json.dumps(config, indent=2).encode())
-    write_atomically(run_dir / "progress.csv", progress_bytes(loop["rows"]))
-    if (run_dir / "adaptation.npz").exists():  # extending a finished run: keep its final test and model
-        save_checkpoint(run_dir, args, loop, trained)  # first, so that a stop from here on resumes the extension
-        os.replace(run_dir / "adaptation.npz", run_dir / f"adaptation_iter{loop['iteration']}.npz")
-        with contextlib.suppress(FileNotFoundError):
-            os.replace(run_dir / "model.pt", run_dir / f"model_iter{loop['iteration']}.pt")
-    print(f"resumed {run_dir} after iteration {loop['iteration']} of {args.iterations}", flush=True)
-    return run_dir
+    def hint(self):
+        where = f"stopped after {self.done} of {self.args.iterations} iterations; "
+        if not self.saved:
+            return where + f"no checkpoint written (one every {self.args.checkpoint_every} iterations): " \
+                "start the run again"
+        return where + (f"last checkpoint after {self.saved}; resume with: "
+                        f"python {ALGO}.py --resume {shlex.quote(str(self.dir))}")
 
+    def new_row(self, iteration, losses):
+        """The iteration's progress row. A non-finite loss or weight ends the run here, before it evaluates."""
+        buffer = self.state["buffer"]
+        row = dict(iteration=iteration, env_steps=self.counts["env_steps"], updates=self.counts["updates"],
+                   wall_time_s=round(time.time() - self.clocks[0], 2),
+                   cpu_time_s=round(time.process_time() - self.clocks[1], 2))
+        row.update(self.counts, **losses)
+        row["inference_window_max"] = max(map(buffer.num_inference_transitions, range(len(buffer.tasks))))
+        bad = [key for key, value in losses.items() if not math.isfinite(value)]
+        if not bad and not all(torch.isfinite(p).all() for p in self.state["agent"].parameters()):
+            bad = ["network weight"]
+        if bad:
+            self.log(row)
+            sys.exit(f"error: non-finite {bad[0]} at iteration {iteration}; stopping (run folder {self.dir} kept)")
+        return row
 
-def save_checkpoint(run_dir, args, loop, trained):
-    """checkpoint.pt: everything the rest of the run depends on (networks, optimizers, alpha, the buffer,
-    every random generator, the counters and the progress rows). Evaluation keeps no state between calls
-    (each builds its envs and generator from the run seed), so it needs none here."""
-    agent, optimizers, buffer, rng, envs = trained
-    state = {"algo": ALGO, "config": vars(args), "model": agent.state_dict(),
-             "loop": dict(loop, checkpoint=loop["iteration"]),
-             "optimizers": {name: optimizer.state_dict() for name, optimizer in optimizers.items()},
-             "buffer": {key: torch.from_numpy(value) for key, value in buffer.state_dict().items()},
-             "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
-                     "cuda": torch.cuda.get_rng_state_all() if args.device == "cuda" else [],
-                     "envs": [[env.np_random.bit_generator.state, env.action_space.np_random.bit_generator.state]
-                              for env in envs]}}
-    write_atomically(run_dir / "checkpoint.pt", torch_bytes(state))
-    loop["checkpoint"] = loop["iteration"]  # only once it is on disk: a signal while writing names the one before
+    def log(self, row):
+        """progress.csv (rewritten whole), the progress line, a checkpoint when due, the stop a signal asked for."""
+        self.rows.append(row)
+        self.done = row["iteration"] + 1
+        write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
+        last_eval = [f"{r[f'eval_return_ep{e + 1}']:.1f}" for r in self.rows if "eval_return_ep1" in r
+                     for e in range(self.args.eval_episodes)][-self.args.eval_episodes:]
+        elapsed, left = max(row["wall_time_s"], 1e-9), self.args.iterations - self.done
+        print(f"iter {self.done}/{self.args.iterations} | env steps {row['env_steps']} | "
+              f"{row['env_steps'] / elapsed:.0f} steps/s | eval return/ep {' '.join(last_eval) or '-'} | "
+              f"ETA {elapsed / self.done * left / 60:.1f} min", flush=True)
+        if self.done % self.args.checkpoint_every == 0 or self.done == self.args.iterations or self.signum:
+            self.save()
+        if self.signum is not None:
+            raise Stop(f"interrupted by {signal.Signals(self.signum).name}", 128 + self.signum)
+
+    def save(self):
+        """checkpoint.pt: everything the rest of the run depends on. Evaluation keeps no state between calls
+        (each builds its envs and generator from the run seed), so it needs none here."""
+        agent, optimizers, buffer, rng, envs = map(self.state.get, ("agent", "optimizers", "buffer", "rng", "envs"))
+        state = {"algo": ALGO, "command_line": self.args.command_line, "config": vars(self.args),
+                 "model": agent.state_dict(), "loop": dict(self.counts, iteration=self.done, rows=self.rows),
+                 "optimizers": {name: optimizer.state_dict() for name, optimizer in optimizers.items()},
+                 "buffer": {key: torch.from_numpy(value) for key, value in buffer.state_dict().items()},
+                 "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
+                         "cuda": torch.cuda.get_rng_state_all() if self.args.device == "cuda" else [],
+                         "envs": [env.rng_state() for env in envs]}}
+        write_atomically(self.dir / "checkpoint.pt", torch_bytes(state))
+        self.saved = self.done  # only once it is on disk: a signal while writing names the one before
+
+    def restore(self, checkpoint):
+        """--resume: the training state and counters of checkpoint.pt, progress.csv cut back to its rows."""
+        agent, optimizers, buffer, rng, envs = map(self.state.get, ("agent", "optimizers", "buffer", "rng", "envs"))
+        try:
+            agent.load_state_dict(checkpoint["model"])
+            for name, optimizer in optimizers.items():
+                optimizer.load_state_dict(checkpoint["optimizers"][name])
+            buffer.load_state_dict({key: value.numpy() for key, value in checkpoint["buffer"].items()})
+            rng.bit_generator.state = checkpoint["rng"]["numpy"]
+            torch.set_rng_state(checkpoint["rng"]["torch"])
+            if self.args.device == "cuda":
+                torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
+            for env, env_state in zip(envs, checkpoint["rng"]["envs"], strict=True):
+                env.set_rng_state(env_state)
+            self.rows, self.done = checkpoint["loop"]["rows"], checkpoint["loop"]["iteration"]
+            self.counts.update({key: checkpoint["loop"][key] for key in self.counts})
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            self.p.error(f"--resume: {self.dir / 'checkpoint.pt'} does not fit the run built from its config "
+                         f"({type(error).__name__})")
+        self.saved = self.done
+        write_atomically(self.dir / "config.json", run_config(self.args))
+        write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
+        print(f"resumed {self.dir} after iteration {self.done} of {self.args.iterations}", flush=True)
+
+    def finish(self):
+        """The final test, then model.pt (after adaptation.npz: a model.pt means the run is complete)."""
+        final_test(self.state["agent"], self.args, self.dir / "adaptation.npz", self.state["buffer"])
+        model = {"algo": ALGO, "command_line": self.args.command_line, "model": self.state["agent"].state_dict()}
+        write_atomically(self.dir / "model.pt", torch_bytes(model))  # what --eval-only reads
+        print(f"run folder: {self.dir}")
+        return self.dir
 
 
 def progress_bytes(rows):
@@ -845,120 +790,25 @@ def progress_bytes(rows):
     return text.getvalue().encode()
 
 
-def log_iteration(run_dir, loop, row, args):
-    """Add an iteration's row to progress.csv (rewritten whole, atomically) and print the progress line."""
-    loop["rows"].append(row)
-    loop["iteration"] = row["iteration"] + 1
-    write_atomically(run_dir / "progress.csv", progress_bytes(loop["rows"]))
-    evaluated = [r for r in loop["rows"] if "eval_return_ep1" in r]
-    last_eval = " ".join(f"{r[f'eval_return_ep{e + 1}']:.1f}" for r in evaluated[-1:]
-                         for e in range(args.eval_episodes))
-    elapsed = max(row["wall_time_s"], 1e-9)
-    eta = elapsed / loop["iteration"] * (args.iterations - loop["iteration"])
-    print(f"iter {loop['iteration']}/{args.iterations} | env steps {row['env_steps']} | "
-          f"{row['env_steps'] / elapsed:.0f} steps/s | eval return/ep {last_eval or '-'} | ETA {eta / 60:.1f} min",
-          flush=True)
-
-
-def stop_if_diverged(run_dir, loop, row, agent, losses, args):
-    """A non-finite loss or weight ends the run before it evaluates (NaN actions would reach the envs)."""
-    bad = [key for key, value in losses.items() if not math.isfinite(value)]
-    if not bad and not all(torch.isfinite(p).all() for p in agent.parameters()):
-        bad = ["network weight"]
-    if bad:
-        log_iteration(run_dir, loop, row, args)
-        sys.exit(f"error: non-finite {bad[0]} at iteration {row['iteration']}; stopping (run folder {run_dir} kept)")
-
-
-def every_task_in_turn(num_tasks, num_envs):
-    """Iteration 0 collects for every train task, num_envs tasks at a time: [0, 1, ..], [num_envs, ..], ..."""
-    return [list(range(first, min(first + num_envs, num_tasks))) for first in range(0, num_tasks, num_envs)]
-
-
-def read_arguments(argv):
-    """parse_args, the torch threads, and for --resume / --eval-only the recorded config and checkpoint."""
-    parser, args = parse_args(argv)
-    torch.set_num_threads(args.threads)
-    checkpoint = None
-    if args.resume or args.eval_only:  # the recorded config replaces the command line's
-        args, checkpoint = recorded_run(parser, args)
-    if not args.eval_only:
-        print("config:", " ".join(f"{key}={value}" for key, value in vars(args).items()), flush=True)
-    return parser, args, checkpoint
-
-
-def end_iteration(run_dir, loop, row, losses, trained, args, stop):
-    """After an iteration's updates: the size of the largest inference window, a stop if a loss or weight
-    diverged, the periodic evaluation when due, the progress row, a checkpoint when due, and the end of the
-    run if a signal came (stop, from one_line_stops)."""
-    agent, _, buffer, _, envs = trained
-    row["inference_window_max"] = max(map(buffer.num_inference_transitions, range(len(buffer.tasks))))
-    stop_if_diverged(run_dir, loop, row, agent, losses, args)
-    last = row["iteration"] == args.iterations - 1
-    if (row["iteration"] + 1) % args.eval_every == 0 or last:
-        result = evaluate(agent, args, "eval", args.eval_runs, buffer)
-        columns = {"return": "returns", **{key: key for key in envs[0].episode_metric_keys}}  # column: result key
-        row.update({f"eval_{name}_ep{e + 1}": float(result[key][..., e].mean())
-                    for name, key in columns.items() for e in range(args.eval_episodes)})
-        if "shift_mmd" in result:
-            row.update(eval_shift_distance=float(result["shift_distance"].mean()),
-                       eval_shift_mmd=float(result["shift_mmd"]))
-    log_iteration(run_dir, loop, row, args)
-    if (row["iteration"] + 1) % args.checkpoint_every == 0 or last:
-        save_checkpoint(run_dir, args, loop, trained)
-    if stop["signum"] is not None:  # a signal came during the iteration: end with the iteration saved
-        if loop["checkpoint"] < loop["iteration"]:
-            save_checkpoint(run_dir, args, loop, trained)
-        raise Interrupted(stop["signum"])
-
-
-def run_clock(loop):
-    """elapsed() -> the wall_time_s and cpu_time_s (this process's CPU seconds, every thread) of a progress
-    row; a resumed run's clocks go on from its last row."""
-    last = loop["rows"][-1] if loop["rows"] else {}
-    wall, cpu = time.time() - last.get("wall_time_s", 0.0), time.process_time() - last.get("cpu_time_s", 0.0)
-    return lambda: dict(wall_time_s=round(time.time() - wall, 2), cpu_time_s=round(time.process_time() - cpu, 2))
-
-
-def resume_hint(loop, args):
-    where = f"stopped after {loop['iteration']} of {args.iterations} iterations; "
-    if not loop["checkpoint"]:
-        return where + f"no checkpoint written (one every {args.checkpoint_every} iterations): start the run again"
-    return (where + f"last checkpoint after {loop['checkpoint']}; resume with: "
-            f"python {ALGO}.py --resume {shlex.quote(loop['run_dir'])}")
-
-
-def shift_statistics(train_mu, train_var, test_mu, test_var):
-    """The representation shift between training-style and test-time latents [tasks, latent] (means and
-    variances of q(z | c)), row i of both from the same task. Per task, ||mu_train - mu_test|| in units of
-    the spread between tasks (the root-mean-square distance of the training-style means from their centre:
-    0 puts the task where training put it, about 1.4 as far off as another task) and, as
-    `shift_distance_sd`, in units of the training-style posterior's spread (root-mean variance over latent
-    dims). Over the tasks, MMD^2 between the two sets of means: Gretton et al.'s (2012) unbiased estimate
-    for paired samples (no i = j terms, so no shift gives 0), Gaussian kernel whose width is the median
-    distance between training-style means; it sees the distribution of latents move, not tasks swapped."""
-    gap = np.linalg.norm(train_mu - test_mu, axis=1)
-    between_tasks = np.sqrt(((train_mu - train_mu.mean(0)) ** 2).sum(1).mean())
-    distance = gap / between_tasks if between_tasks > 0 else np.full_like(gap, np.nan)  # NaN: z ignores the task
-    pooled = np.concatenate([train_mu, test_mu]).astype(np.float64)
-    squared, n = ((pooled[:, None] - pooled[None]) ** 2).sum(-1), len(train_mu)
-    width2 = np.median(squared[:n, :n][np.triu_indices(n, 1)]) or 1.0  # all means equal: any width gives 0
-    kernel = np.exp(-squared / (2 * width2))
-    off_diagonal = [(block.sum() - np.trace(block)) / (n * (n - 1))
-                    for block in (kernel[:n, :n], kernel[n:, n:], kernel[:n, n:])]
-    mmd2 = off_diagonal[0] + off_diagonal[1] - 2 * off_diagonal[2]
-    return {"shift_tasks": np.array(SHIFT_TASKS), "shift_train_latents": train_mu, "shift_train_variances": train_var,
-            "shift_test_latents": test_mu, "shift_test_variances": test_var, "shift_distance": distance,
-            "shift_distance_sd": gap / np.sqrt(train_var.mean(1)), "shift_mmd": np.float64(mmd2)}
-
-
 def mean_losses(losses):
     return {key: float(np.mean([loss[key] for loss in losses])) for key in losses[0]}
 
 
+def test_generator(args, purpose, stream):
+    """The tests' own torch generator (z noise, sampled test actions): they never draw from the training RNG."""
+    return torch.Generator(args.device).manual_seed(derive_seed(args.seed, purpose, stream=stream))
+
+
+def evaluation_columns(result, env, episodes):
+    """A periodic evaluation's progress.csv columns: per test episode the mean return and episode metrics."""
+    names = {"return": "returns", **{key: key for key in env.episode_metric_keys}}  # column: result key
+    return {f"eval_{name}_ep{e + 1}": float(result[key][..., e].mean()) for name, key in names.items()
+            for e in range(episodes)}
+
+
 def final_test(agent, args, path, buffer=None):
     """The final adaptation test (20 test tasks x --final-runs runs x --eval-episodes; with the buffer also
-    the representation shift), saved compressed."""
+    the representation shift's latents), saved compressed."""
     result = evaluate(agent, args, "test", args.final_runs, buffer)
     npz = io.BytesIO()
     np.savez_compressed(npz, **result)
@@ -966,54 +816,30 @@ def final_test(agent, args, path, buffer=None):
     for key in ("returns", "success", "speed_error", "final_distance"):
         if key in result:
             print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
-    if "shift_mmd" in result:
-        print(f"representation shift: {result['shift_distance'].mean():.3f} between-task spreads, "
-              f"MMD^2 {result['shift_mmd']:.4f}")
     print(f"wrote {path}")
     return result
 
 
-def finish_run(run_dir, args, agent, buffer):
-    """The final test, then model.pt (after adaptation.npz: a model.pt means the run is complete)."""
-    final_test(agent, args, run_dir / "adaptation.npz", buffer)
-    model = {"algo": ALGO, "config": vars(args), "model": agent.state_dict()}  # what --eval-only reads
-    write_atomically(run_dir / "model.pt", torch_bytes(model))
-    print(f"run folder: {run_dir}")
-    return run_dir
-
-
-def eval_only(p, args, checkpoint, argv):
-    """--eval-only PATH: the final test of a saved agent, written next to PATH or, with --out DIR, as a new
-    run folder in DIR (the recorded config, a copy of the training's progress.csv) that analyze.py reads."""
-    source = Path(args.eval_only)
-    env = make_env(args.env)
+def eval_only(p, args, checkpoint):
+    """--eval-only PATH: the final test of a saved agent, beside PATH or, with --out DIR, as a run folder in DIR
+    (the recorded config and a copy of the training's progress.csv) that analyze.py reads."""
+    source, env = Path(args.eval_only), make_env(args.env)
     agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], args).to(args.device)
     try:
         agent.load_state_dict(checkpoint["model"])
     except (TypeError, ValueError, RuntimeError) as error:  # weights that do not fit the recorded config
         p.error(f"--eval-only: {source} does not match the network built from its config ({type(error).__name__})")
-    with one_line_stops(lambda: "the final test was not written"):
-        return final_test(agent, args, eval_only_path(p, args, source, argv))
-
-
-def eval_only_path(p, args, source, argv):
-    """Where --eval-only writes, checked before the test (which takes minutes)."""
-    if args.out is None:
-        try:
-            tempfile.TemporaryFile(dir=source.parent).close()
-        except OSError as error:
-            p.error(f"--eval-only: cannot write beside {source} ({error.strerror}); "
-                    "--out DIR writes a run folder there")
-        return source.parent / f"adaptation_eval_{time.time_ns()}.npz"
-    if not (source.parent / "progress.csv").is_file():
-        p.error(f"--eval-only --out: no progress.csv beside {source} "
-                "(a run folder for analyze.py needs the training's)")
-    run_dir = make_run_dir(p, args)
-    write_atomically(run_dir / "config.json", run_config(args, argv))
-    write_atomically(run_dir / "progress.csv", (source.parent / "progress.csv").read_bytes())
-    return run_dir / "adaptation.npz"
+    path = source.parent / f"adaptation_eval_{time.time_ns()}.npz"
+    if args.out is not None:
+        if not (source.parent / "progress.csv").is_file():
+            p.error(f"--eval-only --out: no progress.csv beside {source} (a run folder for analyze.py needs it)")
+        path = make_run_dir(p, args) / "adaptation.npz"
+        write_atomically(path.parent / "progress.csv", (source.parent / "progress.csv").read_bytes())
+    try:
+        return final_test(agent, args, path)
+    except (Stop, KeyboardInterrupt) as error:
+        sys.exit(f"{error or 'interrupted by SIGINT'}; the final test was not written")
 
 
 if __name__ == "__main__":
-    with one_line_stops(lambda: "stopped before the run began; nothing to resume"):  # main() has its own after that
-        main()
+    main()

@@ -276,7 +276,7 @@ def algorithm_setup(module, env_name, threads):
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    _, args = module.parse_args(["--env", env_name, "--threads", str(threads)])
+    _, args, _ = module.parse_args(["--env", env_name, "--threads", str(threads)])
     env_pool = [envs.make_env(env_name, seed=i) for i in range(args.tasks_per_iter)]
     obs_dim, act_dim = env_pool[0].observation_space.shape[0], env_pool[0].action_space.shape[0]
     agent = module.Agent(obs_dim, act_dim, args)
@@ -347,12 +347,12 @@ def bench_varibad(args):
 
 
 def filled_run(module, env_name):
-    """The training state at the end of a default-budget run of `module` on `env_name`: networks, optimizers
-    and a buffer holding as many transitions per task as the default iterations collect (random numbers,
+    """A Run at the end of a default-budget run of `module` on `env_name`: networks, optimizers and a buffer
+    holding as many transitions per task as the default iterations collect (random numbers,
     which torch.save stores as they are, so the size is the real one)."""
     import torch
 
-    _, args = module.parse_args(["--env", env_name])
+    _, args, _ = module.parse_args(["--env", env_name])
     env_pool = [envs.make_env(env_name, seed=i) for i in range(args.tasks_per_iter)]
     obs_dim, act_dim, horizon = (env_pool[0].observation_space.shape[0], env_pool[0].action_space.shape[0],
                                  env_pool[0].max_episode_steps)
@@ -375,9 +375,11 @@ def filled_run(module, env_name):
         for task in tasks:
             buffer.add_trajectory(int(task), {key: rng.standard_normal((length,) if dim is None else (length, dim))
                                               .astype(np.float32) for key, dim in keys.items()})
+    run = module.Run(None, args, None, dict(agent=agent, optimizers=optimizers, buffer=buffer, rng=rng, envs=env_pool),
+                     env_steps=0, updates=0)
     row = {"iteration": 0, "env_steps": 0, "wall_time_s": 0.0, **{f"column_{i}": 0.5 for i in range(30)}}
-    loop = dict(iteration=args.iterations, checkpoint=0, env_steps=0, updates=0, rows=[dict(row)] * args.iterations)
-    return args, loop, (agent, optimizers, buffer, rng, env_pool)
+    run.rows, run.done = [dict(row)] * args.iterations, args.iterations
+    return args, run
 
 
 def bench_checkpoint(args):
@@ -393,11 +395,13 @@ def bench_checkpoint(args):
     rows = []
     for module in (pearl, varibad):
         for env_name in ("point", "cheetah", "ant"):
-            run_args, loop, trained = filled_run(module, env_name)
-            transitions = sum(trained[2].num_transitions(t) for t in range(len(trained[2].tasks)))
+            run_args, run = filled_run(module, env_name)
+            buffer = run.state["buffer"]
+            transitions = sum(buffer.num_transitions(t) for t in range(len(buffer.tasks)))
             with tempfile.TemporaryDirectory() as folder:
+                run.dir = Path(folder)
                 start = time.perf_counter()
-                module.save_checkpoint(Path(folder), run_args, loop, trained)
+                run.save()
                 write_s = time.perf_counter() - start
                 size = (Path(folder) / "checkpoint.pt").stat().st_size
                 start = time.perf_counter()
@@ -422,7 +426,8 @@ def bench_shift(args):
     rows = []
     for module in (pearl, varibad):
         for env_name in ("point", "cheetah", "ant"):
-            run_args, _, (agent, _, buffer, _, _) = filled_run(module, env_name)
+            run_args, run = filled_run(module, env_name)
+            agent, buffer = run.state["agent"], run.state["buffer"]
             seconds = {}
             for label, measure in (("evaluation", lambda: module.evaluate(agent, run_args, "eval", run_args.eval_runs)),
                                    ("shift", lambda: module.representation_shift(agent, buffer, run_args, "eval"))):

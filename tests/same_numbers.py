@@ -2,14 +2,16 @@
 
     python tests/same_numbers.py OLD_CODE_DIR NEW_CODE_DIR [--out DIR] [--quick]
 
-Each copy runs every command below in its own folder (point: 12 iterations with a checkpoint, stopped by
-`--iterations 6` and resumed to 12; cheetah and ant: 3 iterations). Every progress.csv column except the
+Each copy runs every command below in its own folder (point: 12 iterations, stopped by SIGTERM after 6,
+which checkpoints, and resumed; cheetah and ant: 3 iterations). Every progress.csv column except the
 clocks, and every adaptation.npz array both runs wrote, must be equal; keys only one side wrote are listed.
 Not a unit test: it needs two copies of the code and minutes of CPU."""
 import argparse
 import csv
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -27,18 +29,21 @@ COMMANDS = [  # (name, script, arguments); a name ending in "+resume" resumes th
 
 
 def run(code, script, arguments, out):
-    """Run one command in `code`; a point run is stopped after 6 iterations and resumed to its end."""
+    """Run one command in `code`; a point run is stopped by SIGTERM after 6 rows (it checkpoints that
+    iteration and exits) and resumed to its end."""
     command = [sys.executable, f"{script}.py", *arguments, "--out", str(out)]
-    if "--checkpoint-every" in arguments:  # point: train 6 iterations, then resume to 12
-        first = [*command]
-        first[first.index("--iterations") + 1] = "6"
-        subprocess.run(first, cwd=code, check=True, capture_output=True)
-        folder = next(out.iterdir())
-        subprocess.run([sys.executable, f"{script}.py", "--resume", str(folder), "--iterations", "12",
-                        "--threads", "1"], cwd=code, check=True, capture_output=True)
-    else:
+    if "--checkpoint-every" not in arguments:
         subprocess.run(command, cwd=code, check=True, capture_output=True)
-    return next(out.iterdir())
+        return next(out.iterdir())
+    process = subprocess.Popen(command, cwd=code, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    while not list(out.glob("*/progress.csv")) or len(next(out.glob("*/progress.csv")).read_text().splitlines()) < 7:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGTERM)
+    process.communicate()
+    folder = next(out.iterdir())
+    subprocess.run([sys.executable, f"{script}.py", "--resume", str(folder), "--threads", "1"], cwd=code, check=True,
+                   capture_output=True)
+    return folder
 
 
 def compare(old, new):

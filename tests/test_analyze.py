@@ -103,9 +103,9 @@ def build_runs(root):
     return root
 
 
-FIGURES = ["training_curves.png", "adaptation.png", "tsne_point_pearl.png", "tsne_point_varibad.png",
-           "tsne_cheetah_pearl.png", "behaviour_point_pearl_long.png", "behaviour_point_varibad_short.png",
-           "behaviour_cheetah_pearl_long.png", "tsne_ant_varibad.png", "behaviour_ant_varibad_long.png",
+FIGURES = ["training_curves.png", "adaptation.png", "tsne_point.png", "tsne_cheetah.png", "tsne_ant.png",
+           "behaviour_point_pearl_long.png", "behaviour_point_varibad_short.png", "behaviour_cheetah_pearl_long.png",
+           "behaviour_ant_varibad_long.png",
            "paths_point.png", "paths_ant.png"]
 
 
@@ -113,7 +113,7 @@ FIGURES = ["training_curves.png", "adaptation.png", "tsne_point_pearl.png", "tsn
 def output(tmp_path_factory):
     runs = build_runs(tmp_path_factory.mktemp("runs"))
     out = tmp_path_factory.mktemp("figures")
-    assert analyze.main([str(runs), "--out", str(out)]) == 0
+    assert analyze.main([str(runs), "--out", str(out), "--all-figures"]) == 0
     return out
 
 
@@ -226,7 +226,7 @@ def test_ablations_are_grouped_apart_and_named(tmp_path):
         make_run(runs, "point", "varibad", "long", seed, 0.2, [1] * 5, stale_beliefs=True, kl_weight=0.01)
     make_run(runs, "point", "pearl", "long", 0, 0.5, [1] * 5, kl_lambda=0.1)  # pearl's own family: no setting
     out = tmp_path / "figures"
-    assert analyze.main([str(runs), "--out", str(out)]) == 0
+    assert analyze.main([str(runs), "--out", str(out), "--all-figures"]) == 0
     rows = summary_rows((out / "summary.md").read_text(encoding="utf-8"))
     assert rows[("point", "varibad", "long", "default")].count("0.80 ± 0.00") == 5
     assert rows[("point", "varibad", "long", "stale_beliefs=True")].count("0.20 ± 0.00") == 5
@@ -247,6 +247,7 @@ def test_regeneration_is_byte_for_byte(tmp_path):
         assert result.returncode == 0, result.stderr
     names = sorted(path.name for path in first.iterdir())
     assert names == sorted(path.name for path in second.iterdir()) and "summary.md" in names
+    assert not any(name.startswith("behaviour_") for name in names)  # drawn with --all-figures only
     for name in names:
         assert (first / name).read_bytes() == (second / name).read_bytes(), name
 
@@ -311,7 +312,7 @@ def test_half_written_runs_are_skipped_with_a_message(tmp_path, capsys):
     np.savez(no_latents / "adaptation.npz", **arrays)
 
     out = tmp_path / "figures"
-    assert analyze.main([str(runs), "--out", str(out)]) == 0
+    assert analyze.main([str(runs), "--out", str(out), "--all-figures"]) == 0
     captured = capsys.readouterr()  # analyze.py reports on stdout
     err = captured.out
     assert "Traceback" not in captured.err
@@ -326,7 +327,7 @@ def test_half_written_runs_are_skipped_with_a_message(tmp_path, capsys):
     assert f"skipping {strings}: adaptation.npz array returns is not numeric" in err
     assert f"skipping {no_latents}: adaptation.npz lacks the array(s) latents" in err
     assert "found 1 runs in 1 groups" in err
-    for name in ["training_curves.png", "adaptation.png", "tsne_point_pearl.png", "behaviour_point_pearl_short.png"]:
+    for name in ["training_curves.png", "adaptation.png", "tsne_point.png", "behaviour_point_pearl_short.png"]:
         assert (out / name).stat().st_size > 0
         assert f"wrote {out / name}" in err
     assert "| point | pearl | short | default | 0 | 1.00 |" in (out / "summary.md").read_text(encoding="utf-8")
@@ -414,7 +415,7 @@ def test_figure_file_names_name_an_arm_or_its_setting():
     """A setting becomes part of a figure's file name: a named arm by its name, a short setting as itself, a
     long one by a stable hash (the same name in every process)."""
     assert analyze.setting_slug("") == ""
-    assert analyze.setting_slug(analyze.ANT_HOUR_VARIBAD) == "_CPU-hour_study"
+    assert analyze.setting_slug(analyze.arm_setting("varibad", "CPU-hour study")) == "_CPU-hour_study"
     assert analyze.setting_slug("stale_beliefs=True") == "_stale_beliefs=True"
     long_setting = " ".join(f"flag_{i}={i}" for i in range(12))
     assert analyze.setting_slug(long_setting) == "_" + hashlib.sha1(long_setting.encode()).hexdigest()[:10]
@@ -763,7 +764,7 @@ def test_plan_takes_a_flag_an_older_run_lacks_as_its_default(tmp_path, capsys):
 @pytest.mark.filterwarnings("ignore:Precision loss")  # planted runs: nearly equal values within a seed
 def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, monkeypatch):
     """K is a number: last-K groups go to dial_<env>.png (short = 1, long = all), not to arm figures, and
-    their line styles follow K. The third panel is the representation shift, from the runs that measured it."""
+    their line styles follow K. The second panel is the representation shift, from the runs that measured it."""
     for seed in (0, 1):
         for k, (memory, success) in enumerate([("short", 0.3), ("last-2", 0.4), ("last-8", 0.5), ("long", 0.6)]):
             folder = make_run(tmp_path / "runs", "point", "pearl", memory, seed, success + 0.02 * seed, [1] * 5,
@@ -780,7 +781,7 @@ def test_last_k_runs_are_drawn_against_k_not_as_more_legend_entries(tmp_path, mo
     line = drawn["dial_point.png"].axes[0].lines[0]
     assert list(line.get_xdata()) == [1, 2, 8, 1 + 150 * 5 / 80]  # long at the rounds a task holds at the end
     np.testing.assert_allclose(line.get_ydata(), [0.31, 0.41, 0.51, 0.61])
-    shift = drawn["dial_point.png"].axes[2].lines[0]
+    shift = drawn["dial_point.png"].axes[1].lines[0]
     assert list(shift.get_xdata()) == [1, 8, 1 + 150 * 5 / 80]
     np.testing.assert_allclose(shift.get_ydata(), [0.05, 2.05, 3.05])
     memories = ["long", "short", "last-8", "last-2"]
@@ -875,7 +876,7 @@ def test_the_paths_figure_names_its_one_goal_once_and_each_panel_its_episodes(tm
     drawn = {}
     real_save = analyze.save
     monkeypatch.setattr(analyze, "save", lambda fig, path: drawn.setdefault(path.name, fig) and real_save(fig, path))
-    assert analyze.main([str(tmp_path / "runs"), "--out", str(tmp_path / "figures")]) == 0
+    assert analyze.main([str(tmp_path / "runs"), "--out", str(tmp_path / "figures"), "--all-figures"]) == 0
     figure = drawn["paths_ant.png"]
     middle = np.degrees(np.linspace(0.1, np.pi - 0.1, TASKS))[TASKS // 2]  # the planted median goal
     assert f"goal angle {middle:.0f}°" in figure.get_suptitle()

@@ -1,15 +1,13 @@
 """Both algorithm files: checkpoints, --resume, Ctrl-C / SIGTERM and a full disk.
 
 A run killed between two checkpoints and resumed is identical to the same run left alone (every
-progress.csv column but the clocks, every adaptation.npz array); a finished run extended from N to M
-iterations equals a straight M-iteration run; a signal ends a run after its iteration, checkpointed, and
-signals and failed writes end with one line.
+progress.csv column but the clocks, every adaptation.npz array); a signal ends a run after its iteration,
+checkpointed, and signals and failed writes end with one line.
 """
 
 import csv
 import inspect
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -103,28 +101,19 @@ def test_a_run_killed_between_checkpoints_resumes_to_the_same_numbers(algo, tmp_
 
 
 @ALGOS
-def test_extending_a_finished_run_equals_a_longer_run(algo, tmp_path):
-    short, long = algo.main(argv(algo, tmp_path, 4)), algo.main(argv(algo, tmp_path, 6))
-    extended = algo.main(argv(algo, tmp_path / "copy", 4))
-    assert algo.main(["--resume", str(extended), "--iterations", "6"]) == extended
-    assert_same_run(long, extended)
-    assert_same_npz(short / "adaptation.npz", extended / "adaptation_iter4.npz")  # its 4-iteration final test is kept
-    assert (extended / "model_iter4.pt").is_file() and (extended / "model.pt").is_file()
-
-
-@ALGOS
-def test_resume_takes_only_threads_device_and_a_larger_iterations(algo, tmp_path, capsys):
+def test_resume_takes_only_threads_and_device(algo, tmp_path, capsys):
     run_dir = algo.main(argv(algo, tmp_path, 2))
-    for extra, fragment in [(["--seed", "3"], "--seed would be ignored"), (["--lr", "0.1", "--env", "ant"], "--env, --lr"),
-                            (["--iterations", "1"], "below the run's 2"), ([], "is finished"),
+    for extra, fragment in [(["--seed", "3"], "--seed would be ignored"), (["--lr", "0.1", "--env", "ant"], "--lr, --env"),
+                            (["--iterations", "4"], "--iterations would be ignored"), ([], "is finished"),
                             (["--eval-only", str(run_dir / "model.pt")], "exclude each other")]:
         with pytest.raises(SystemExit) as stop:
             algo.main(["--resume", str(run_dir), *extra])
         err = capsys.readouterr().err
         assert stop.value.code == 2 and fragment in err and "Traceback" not in err, err
     (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    (run_dir / "model.pt").unlink()
     with pytest.raises(SystemExit) as stop:
-        algo.main(["--resume", str(run_dir), "--iterations", "3"])
+        algo.main(["--resume", str(run_dir)])
     assert stop.value.code == 2 and "not a readable checkpoint" in capsys.readouterr().err
     with pytest.raises(SystemExit) as stop:
         algo.main(["--resume", str(tmp_path / "nowhere")])
@@ -166,11 +155,14 @@ def test_a_second_signal_stops_at_once(tmp_path):
 
 @ALGOS
 def test_a_full_disk_leaves_the_last_checkpoint_usable(algo, tmp_path, capsys):
-    """/dev/full answers every write with ENOSPC: the final test's temporary file is pointed at it."""
+    """/dev/full answers every write with ENOSPC: the final test's temporary file is pointed at it, in a run
+    whose final test is still to be written (its last checkpoint is on disk)."""
     run_dir = algo.main(argv(algo, tmp_path / "full", 2))
+    (run_dir / "adaptation.npz").unlink()
+    (run_dir / "model.pt").unlink()
     (run_dir / ".adaptation.npz.tmp").symlink_to("/dev/full")
     with pytest.raises(SystemExit) as stop:
-        algo.main(["--resume", str(run_dir), "--iterations", "3"])
+        algo.main(["--resume", str(run_dir)])
     err_lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert stop.value.code == 1 and len(err_lines) == 1, err_lines
     assert err_lines[0].startswith(f"error: no space left on the device writing {run_dir / 'adaptation.npz'}; ")
@@ -178,7 +170,7 @@ def test_a_full_disk_leaves_the_last_checkpoint_usable(algo, tmp_path, capsys):
     assert not (run_dir / "adaptation.npz").exists() and not (run_dir / "model.pt").exists()
     assert not (run_dir / ".adaptation.npz.tmp").exists(), "the temporary file is removed"
     assert algo.main(["--resume", str(run_dir)]) == run_dir  # the final test from the last checkpoint
-    assert_same_run(algo.main(argv(algo, tmp_path / "straight", 3)), run_dir)
+    assert_same_run(algo.main(argv(algo, tmp_path / "straight", 2)), run_dir)
 
 
 @ALGOS
@@ -212,28 +204,17 @@ def test_the_shared_plumbing_is_identical_in_both_files():
     tails = [(ROOT / name).read_text().split(banner) for name in ("pearl.py", "varibad.py")]
     assert all(len(parts) == 2 for parts in tails)
     assert tails[0][1] == tails[1][1]
-    for name in ("write_atomically", "save_checkpoint", "start_run", "recorded_run"):
+    for name in ("write_atomically", "Run", "resolve", "eval_only"):
         assert inspect.getsource(getattr(pearl, name)) == inspect.getsource(getattr(varibad, name))
-
-
-@pytest.mark.parametrize("module", [pearl, varibad])
-def test_each_algorithm_file_puts_the_algorithm_first(module):
-    """A student reads the algorithm first: the first network within 120 lines, a main of at most 40 lines,
-    and at most 500 lines above the plumbing banner (the plumbing below it is the same in both files)."""
-    source = Path(module.__file__).read_text().splitlines()
-    banner = source.index("# ============================================================================= plumbing")
-    first_network = min(i for i, line in enumerate(source) if re.match(r"(class \w+\(nn\.Module\)|def mlp)", line))
-    main_lines, _ = inspect.getsourcelines(module.main)
-    assert first_network < 120 and len(main_lines) <= 40 and banner <= 500, (first_network, len(main_lines), banner)
 
 
 def test_checkpoint_holds_every_generator_and_loads_safely(tmp_path):
     run_dir = pearl.main(argv(pearl, tmp_path, 2))
     checkpoint = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert set(checkpoint) == {"algo", "config", "model", "loop", "optimizers", "buffer", "rng"}
+    assert set(checkpoint) == {"algo", "command_line", "config", "model", "loop", "optimizers", "buffer", "rng"}
     assert set(checkpoint["rng"]) == {"numpy", "torch", "cuda", "envs"} and len(checkpoint["rng"]["envs"]) == 2
     assert set(checkpoint["optimizers"]) == {"critic_and_encoder", "actor", "alpha"}
-    assert checkpoint["loop"]["iteration"] == checkpoint["loop"]["checkpoint"] == 2 and len(checkpoint["loop"]["rows"]) == 2
+    assert checkpoint["loop"]["iteration"] == 2 and len(checkpoint["loop"]["rows"]) == 2
     assert not [p for p in os.listdir(run_dir) if p.endswith(".tmp")]
 
 

@@ -116,16 +116,14 @@ def test_beliefs_refreshed_less_often_than_the_run_lasts_are_the_stale_ones(tmp_
 
 
 @ALGOS
-def test_the_ant_tests_sample_actions_and_a_config_from_before_the_flag_keeps_the_mean(algo):
-    """The ant's per-env default is sampled test actions; a recorded config without the key (a run from
-    before the flag, which tested the mean action) resumes and retests as it ran."""
-    parser, args = algo.parse_args(["--env", "ant"])
-    assert args.sample_test_actions is True
-    assert algo.parse_args(["--env", "point"])[1].sample_test_actions is False
-    config = {key: value for key, value in vars(args).items() if key not in ("sample_test_actions", "refresh_every")}
-    recorded = algo.checked_config(parser, config, "config.json")
-    assert recorded.sample_test_actions is False
-    assert getattr(recorded, "refresh_every", 1) == 1 and (algo is varibad) == hasattr(recorded, "refresh_every")
+def test_the_ant_tests_sample_actions_and_the_record_spells_out_either_choice(algo):
+    """The ant's per-env default is sampled test actions, the point robot's the mean action; the recorded
+    command line says which, so that a resume or a retest of either run tests as it ran."""
+    _, ant, _ = algo.parse_args(["--env", "ant"])
+    _, point, _ = algo.parse_args(["--env", "point"])
+    assert ant.sample_test_actions is True and "--sample-test-actions" in ant.command_line
+    assert point.sample_test_actions is False and "--no-sample-test-actions" in point.command_line
+    assert algo.parse_args(point.command_line + ["--env", "ant"])[1].sample_test_actions is False
 
 
 @ALGOS
@@ -135,7 +133,7 @@ def test_the_ant_tests_sample_actions_and_a_config_from_before_the_flag_keeps_th
     (["--threads", "2147483648"], ["--threads", "must be an integer in [1, 256]"]),
     (["--threads", "0"], ["--threads"]),
     (["--batch-size", "10000000000"], ["--batch-size", "[1, 8192]"]),
-    (["--batch-size", "1e10"], ["--batch-size", "must be an integer, got '1e10'"]),
+    (["--batch-size", "1e10"], ["--batch-size", "must be an integer in [1, 8192], got '1e10'"]),
     (["--hidden", "10000000"], ["--hidden", "[1, 4096]"]),
     (["--encoder-hidden", "10000000"], ["--encoder-hidden"]),
     (["--latent-dim", "1000000000"], ["--latent-dim", "[1, 256]"]),
@@ -203,26 +201,21 @@ def test_eval_only_rejects_files_that_are_not_checkpoints(algo, checkpoints, tmp
     torch.save([1, 2, 3], a_list)
     code = tmp_path / "code.pt"  # a pickle that would run code if loaded without weights_only
     code.write_bytes(pickle.dumps(print, protocol=2))
-    no_config = tmp_path / "no_config.pt"
-    torch.save({"algo": algo.__name__, "model": {}}, no_config)
+    no_record = tmp_path / "no_record.pt"
+    torch.save({"algo": algo.__name__, "model": {}}, no_record)
     for path, fragment in [(text, "not a readable checkpoint"), (truncated, "not a readable checkpoint"),
                            (code, "not a readable checkpoint"), (a_list, f"not a {algo.__name__}.py checkpoint"),
-                           (no_config, f"not a {algo.__name__}.py checkpoint")]:
+                           (no_record, f"not a {algo.__name__}.py checkpoint"), (tmp_path, "is not a file")]:
         expect_usage_error(algo, ["--eval-only", str(path)], capsys, fragment)
-    partial = torch.load(checkpoints[algo], weights_only=True)
-    del partial["config"]["hidden"]
-    torch.save(partial, tmp_path / "partial.pt")
-    expect_usage_error(algo, ["--eval-only", str(tmp_path / "partial.pt")], capsys, "lacks hidden")
-    expect_usage_error(algo, ["--eval-only", str(tmp_path / ("x" * 256))], capsys, "not usable (File name too long)")
-    for key, value, fragment in [("hidden", 32, "does not match the network"),
-                                 ("latent_dim", "5", "latent_dim = '5' is not a value --latent-dim takes"),
-                                 ("alpha", 0.0, "alpha = 0.0 is not a value"), ("env", "moon", "env = 'moon'"),
-                                 ("eval_episodes", 0, "eval_episodes = 0"), ("seed", -1, "seed = -1"),
-                                 ("eval_episodes", 10**9, "eval_episodes = 1000000000"),
-                                 ("episodes_per_task" if algo is varibad else "prior_episodes", "2", "= '2'"),
-                                 ("autotune", 1, "autotune = 1"), ("meta_batch", 81, "80 train tasks")]:
+    # The recorded command line is parsed like a typed one: an edited record fails as the typed flag would.
+    for flag, value, fragment in [("--hidden", "32", "does not match the network"),
+                                  ("--latent-dim", "5.0", "--latent-dim: must be an integer"),
+                                  ("--alpha", "0.0", "--alpha: must be a positive number"), ("--env", "moon", "--env"),
+                                  ("--eval-episodes", "0", "--eval-episodes"), ("--seed", "-1", "--seed"),
+                                  ("--meta-batch", "81", "80 train tasks")]:
         edited = torch.load(checkpoints[algo], weights_only=True)
-        edited["config"][key] = value
+        line = edited["command_line"]
+        line[line.index(flag) + 1] = value
         torch.save(edited, tmp_path / "edited.pt")
         expect_usage_error(algo, ["--eval-only", str(tmp_path / "edited.pt")], capsys, fragment)
 
@@ -255,11 +248,11 @@ def test_help_shows_defaults_and_the_per_env_table(algo, capsys):
     with pytest.raises(SystemExit):
         algo.main(["--help"])
     text = capsys.readouterr().out
-    assert "(default: 0.005)" in text and "per-env defaults" in text and "cheetah" in text
-    assert "run seed (tune on >= 100; study seeds 0-4) (default: 0)" in " ".join(text.split())  # 0 is shown too
+    assert "(default: 0.005)" in text and "cheetah" in text and "training iterations (default: " in text
+    assert "run seed (tune on >= 100; study seeds 0-9) (default: 0)" in " ".join(text.split())  # 0 is shown too
     assert "torch CPU threads" in text and "(default: 1)" in text
     assert "short-all" in text
-    parser, _ = algo.parse_args([])  # every flag has a help string
+    parser, _, _ = algo.parse_args([])  # every flag has a help string
     assert all(action.help for action in parser._actions), [a.dest for a in parser._actions if not a.help]
 
 

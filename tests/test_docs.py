@@ -114,9 +114,9 @@ def test_the_ant_cpu_hour_study_keeps_its_verdicts():
     """The verdicts name the CPU-hour study's ant runs by the setting group_runs gives them (the store holds
     runs at today's defaults too); a renamed or retuned flag would silently drop those verdict rows."""
     groups = store_groups(0, 9)
-    for algo, arm in [("pearl", analyze.ANT_HOUR_PEARL), ("varibad", analyze.ANT_HOUR_VARIBAD)]:
+    for algo, arm in [(algo, analyze.arm_setting(algo, "CPU-hour study")) for algo in ("pearl", "varibad")]:
         for memory in ("long", "short"):
             assert [run["seed"] for run in groups.get(("ant", algo, memory, arm), [])] == [0, 1, 2], (algo, memory)
     hour_rows = [row for row in analyze.verdict_rows(groups) if row["env"] == "ant"
-                 and analyze.ANT_HOUR_PEARL in (row["cell_a"][2], row["cell_b"][2])]
+                 and analyze.arm_setting("pearl", "CPU-hour study") in (row["cell_a"][2], row["cell_b"][2])]
     assert hour_rows and all(row["label"] != "too few seeds" for row in hour_rows)

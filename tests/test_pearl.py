@@ -81,14 +81,11 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert result["returns"].shape == (tasks, runs, episodes)
     assert result["success"].shape == (tasks, runs, episodes)
     assert result["latents"].shape == result["latent_variances"].shape == (tasks, runs, latent)
-    shift_tasks = len(SHIFT_TASKS)  # the representation shift: per train task, and MMD^2 over them
+    shift_tasks = len(SHIFT_TASKS)  # the representation shift's latents per train task (analyze.py measures it)
     assert result["shift_tasks"].tolist() == list(SHIFT_TASKS)
     for key in ("shift_train_latents", "shift_train_variances", "shift_test_latents", "shift_test_variances",
                 "shift_floor_latents", "shift_floor_variances"):
         assert result[key].shape == (shift_tasks, latent), key
-    assert result["shift_distance"].shape == result["shift_distance_sd"].shape == (shift_tasks,)
-    assert result["shift_mmd"].shape == ()
-    assert all(math.isfinite(float(row[c])) for row in rows for c in ("eval_shift_distance", "eval_shift_mmd"))
     assert result["tasks"].shape == (tasks, 1 if env == "cheetah" else 2)
     assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
     assert all(np.isfinite(result[key]).all() for key in result.files)
@@ -96,25 +93,6 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     check_env_metrics(env, result, rows)
     checkpoint = torch.load(run_dir / "model.pt", weights_only=False)
     assert checkpoint["model"]["actor.net.0.weight"].shape[1] == OBS_DIM[env] + latent
-
-
-def test_shift_is_measured_against_the_spread_between_tasks_and_mmd_grows_with_the_shift():
-    """shift_statistics: ||mu_train - mu_test|| per task over the spread between the tasks' training-style
-    means, and over sqrt(mean var_train); the unbiased MMD^2 is near 0 for two sets of means from one
-    distribution, exactly 0 for no shift, and large for sets three spreads apart."""
-    train_mu = np.zeros((20, 5))
-    train_mu[:, 0] = np.tile([1.0, -1.0], 10)  # centre 0, every task 1 from it: a spread of 1
-    train_var = np.full((20, 5), 4.0)
-    stats = pearl.shift_statistics(train_mu, train_var, train_mu + [0, 0.5, 0, 0, 0], train_var)
-    np.testing.assert_allclose(stats["shift_distance"], 0.5)
-    np.testing.assert_allclose(stats["shift_distance_sd"], 0.25)  # sd 2
-    rng = np.random.default_rng(0)
-    train_mu = rng.standard_normal((20, 5))
-    same = pearl.shift_statistics(train_mu, train_var, rng.standard_normal((20, 5)), train_var)["shift_mmd"]
-    apart = pearl.shift_statistics(train_mu, train_var, rng.standard_normal((20, 5)) + 3.0, train_var)["shift_mmd"]
-    assert abs(same) < 0.05 and apart > 0.5
-    assert pearl.shift_statistics(train_mu, train_var, train_mu, train_var)["shift_mmd"] == pytest.approx(0, abs=1e-12)
-    assert pearl.shift_statistics(train_mu[:2] * 0, train_var[:2], train_mu[:2] * 0, train_var[:2])["shift_mmd"] == 0
 
 
 def test_eval_only_reproduces_stored_adaptation(tiny_runs):
@@ -131,7 +109,8 @@ def test_eval_only_rejects_missing_and_mismatched_checkpoints(tiny_runs, tmp_pat
     assert exit_info.value.code == 2 and "does not exist" in capsys.readouterr().err
 
     checkpoint = torch.load(tiny_runs["point"] / "model.pt", weights_only=False)
-    checkpoint["config"]["hidden"] = 32  # the stored weights are 16 wide
+    line = checkpoint["command_line"]
+    line[line.index("--hidden") + 1] = "32"  # the stored weights are 16 wide
     torch.save(checkpoint, tmp_path / "bad.pt")
     with pytest.raises(SystemExit) as exit_info:
         pearl.main(["--eval-only", str(tmp_path / "bad.pt")])
@@ -167,16 +146,21 @@ def test_per_env_defaults_apply_where_no_flag_is_given():
     assert [resolved[env].iterations for env in ("point", "cheetah", "ant")] == [150, 200, 1300]
     assert [resolved[env].eval_every for env in ("point", "cheetah", "ant")] == [10, 10, 25]
     assert (resolved["point"].gamma, resolved["point"].reward_scale, resolved["ant"].gamma) == (0.9, 100.0, 0.99)
-    _, flagged = pearl.parse_args(["--env", "ant", "--eval-every", "5", "--iterations", "7"])
+    _, flagged, _ = pearl.parse_args(["--env", "ant", "--eval-every", "5", "--iterations", "7"])
     assert (flagged.eval_every, flagged.iterations) == (5, 7)
 
 
-def test_the_short_flag_updates_per_iter_sets_the_same_setting():
-    """PEARL's gradient steps have a second, shorter flag `--updates-per-iter`; both spellings set one value."""
-    _, short_name = pearl.parse_args(["--env", "point", "--updates-per-iter", "7"])
-    _, long_name = pearl.parse_args(["--env", "point", "--rl-updates-per-iter", "7"])
-    assert short_name.rl_updates_per_iter == long_name.rl_updates_per_iter == 7
-    assert "updates_per_iter" not in vars(short_name)  # one config.json key, so plan matches old runs
+def test_a_run_records_every_flag_and_its_help_shows_the_chosen_envs_defaults(capsys):
+    """config.json's command line spells out every resolved flag, so that --resume and --eval-only re-parse
+    the run exactly; `--env ant --help` shows the ant's values."""
+    _, args, _ = pearl.parse_args(["--env", "ant", "--oracle"])
+    again = pearl.parse_args(args.command_line)[1]
+    assert vars(again) == vars(args)
+    assert "--oracle" in args.command_line and "--no-dense-critic" in args.command_line
+    assert args.command_line[args.command_line.index("--iterations") + 1] == "1300"
+    with pytest.raises(SystemExit):
+        pearl.parse_args(["--env", "ant", "--help"])
+    assert "training iterations (default: 1300)" in " ".join(capsys.readouterr().out.split())
 
 
 @pytest.mark.parametrize("memory", ["short", "short-all", "long"])
@@ -231,7 +215,7 @@ def test_oracle_feeds_the_true_task_and_trains_no_encoder(tmp_path):
     assert "eval_shift_mmd" not in read_progress(run_dir)[0]
     model = torch.load(run_dir / "model.pt", weights_only=True)
     torch.manual_seed(0)  # the training run's seed: the same initial encoder
-    _, args = pearl.parse_args(TINY + ["--env", "point"])
+    _, args, _ = pearl.parse_args(TINY + ["--env", "point"])
     initial = pearl.Agent(2, 2, args).encoder.state_dict()
     for key, value in initial.items():
         torch.testing.assert_close(model["model"][f"encoder.{key}"], value)

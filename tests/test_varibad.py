@@ -37,7 +37,7 @@ def tiny_runs(tmp_path_factory):
 
 
 def small_agent(obs_dim=2, act_dim=2):
-    _, args = varibad.parse_args(["--hidden", "32", "--encoder-hidden", "32"])
+    _, args, _ = varibad.parse_args(["--hidden", "32", "--encoder-hidden", "32"])
     torch.manual_seed(0)
     return varibad.Agent(obs_dim, act_dim, args)
 
@@ -93,7 +93,7 @@ def test_refresh_beliefs_recomputes_stored_beliefs_with_the_current_encoder():
     agent = small_agent()
     buffer = MultiTaskBuffer(2, memory="short")
     envs = [make_env("point", seed=0), make_env("point", seed=1)]
-    _, args = varibad.parse_args(["--env", "point"])
+    _, args, _ = varibad.parse_args(["--env", "point"])
     for _ in range(2):
         varibad.collect(agent, envs, [0, 1], buffer, 1, args)
     with torch.no_grad():
@@ -118,7 +118,7 @@ def test_elbo_is_finite_and_decreases_on_a_fixed_batch():
     agent = small_agent()
     buffer = MultiTaskBuffer(4, memory="long")
     envs = [make_env("point-dense", seed=i) for i in range(4)]
-    _, args = varibad.parse_args(["--episodes-per-task", "1"])
+    _, args, _ = varibad.parse_args(["--episodes-per-task", "1"])
     varibad.collect(agent, envs, [0, 1, 2, 3], buffer, 1, args, random_actions=True)
     rng = np.random.default_rng(0)
     batch = varibad.as_tensors({k: np.concatenate([buffer.sample_trajectories(t, 2, rng)[k] for t in range(4)])
@@ -162,14 +162,11 @@ def test_tiny_run_writes_complete_run_folder(tiny_runs, env):
     assert result["returns"].shape == (tasks, runs, episodes)
     assert result["success"].shape == (tasks, runs, episodes)
     assert result["latents"].shape == result["latent_variances"].shape == (tasks, runs, latent)
-    shift_tasks = len(SHIFT_TASKS)  # the representation shift: per train task, and MMD^2 over them
+    shift_tasks = len(SHIFT_TASKS)  # the representation shift's latents per train task (analyze.py measures it)
     assert result["shift_tasks"].tolist() == list(SHIFT_TASKS)
     for key in ("shift_train_latents", "shift_train_variances", "shift_test_latents", "shift_test_variances",
                 "shift_floor_latents", "shift_floor_variances"):
         assert result[key].shape == (shift_tasks, latent), key
-    assert result["shift_distance"].shape == result["shift_distance_sd"].shape == (shift_tasks,)
-    assert result["shift_mmd"].shape == ()
-    assert all(math.isfinite(float(row[c])) for row in rows for c in ("eval_shift_distance", "eval_shift_mmd"))
     assert result["tasks"].shape == (tasks, 1 if env == "cheetah" else 2)
     assert result["positions"].shape == (tasks, runs, episodes, HORIZON[env], 2)
     assert all(np.isfinite(result[key]).all() for key in result.files)
@@ -193,7 +190,8 @@ def test_eval_only_rejects_missing_and_mismatched_checkpoints(tiny_runs, tmp_pat
     assert exit_info.value.code == 2 and "does not exist" in capsys.readouterr().err
 
     checkpoint = torch.load(tiny_runs["point"] / "model.pt", weights_only=False)
-    checkpoint["config"]["latent_dim"] = 3  # the stored weights have latent 5
+    line = checkpoint["command_line"]
+    line[line.index("--latent-dim") + 1] = "3"  # the stored weights have latent 5
     torch.save(checkpoint, tmp_path / "bad.pt")
     with pytest.raises(SystemExit) as exit_info:
         varibad.main(["--eval-only", str(tmp_path / "bad.pt")])
@@ -230,9 +228,9 @@ def test_per_env_defaults_apply_where_no_flag_is_given():
     assert [resolved[env].tasks_per_iter for env in ("point", "cheetah", "ant")] == [5, 3, 10]
     assert [resolved[env].refresh_every for env in ("point", "cheetah", "ant")] == [1, 1, 10]
     assert (resolved["point"].eval_every, resolved["ant"].iterations) == (10, 1100)
-    _, flagged = varibad.parse_args(["--env", "ant", "--autotune", "--batch-size", "64"])
+    _, flagged, _ = varibad.parse_args(["--env", "ant", "--autotune", "--batch-size", "64"])
     assert (flagged.autotune, flagged.batch_size) == (True, 64)
-    _, flagged = varibad.parse_args(["--env", "point", "--autotune"])
+    _, flagged, _ = varibad.parse_args(["--env", "point", "--autotune"])
     assert flagged.autotune is True
 
 
