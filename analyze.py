@@ -1,6 +1,6 @@
 """Figures, tables and a study plan from run folders (their format: results/README.md).
 
-    python analyze.py RUNS_DIR [--out figures] [--seeds 0-4] [--all-figures]
+    python analyze.py RUNS_DIR [--out RUNS_DIR/figures] [--seeds 0-9] [--all-figures] [--all-figures]
     python analyze.py plan --env point --algo pearl varibad --memory long short --seeds 0-4 \
         [--results results] [-- FLAGS]
 
@@ -1528,7 +1528,8 @@ def main(argv=None):
         return plan(argv[1:])
     parser = argparse.ArgumentParser(description="Figures and tables from run folders (or: analyze.py plan --help).")
     parser.add_argument("runs_dir", type=Path, metavar="RUNS_DIR", help="folder searched recursively for runs")
-    parser.add_argument("--out", type=Path, default=Path("figures"), help="output folder (default: figures)")
+    parser.add_argument("--out", type=Path, help="output folder (default: RUNS_DIR/figures; the study's own "
+                        "figures: --out figures)")
     parser.add_argument("--seeds", type=parse_seeds, help="only these run seeds, e.g. 0-4 (default: all)")
     parser.add_argument("--all-figures", action="store_true", help="also draw behaviour_*.png (three test goals per "
                         "group), which no document shows")
@@ -1538,6 +1539,7 @@ def main(argv=None):
         parser.error(f"RUNS_DIR {args.runs_dir} {problem}")
     if not any(args.runs_dir.rglob("config.json")):
         parser.error(f"no run folders (directories with config.json) under {args.runs_dir}")
+    args.out = args.out or args.runs_dir / "figures"  # never over figures it did not write
     checked_out_dir(parser, args.out, create=False)
     try:  # reading and grouping the runs asks the scripts for their defaults
         runs, skipped = load_runs(args.runs_dir)

@@ -279,6 +279,15 @@ def test_a_script_that_cannot_answer_is_one_clear_error(tmp_path, monkeypatch, c
         capsys.readouterr().err)
 
 
+def test_a_students_runs_get_their_own_figures_folder(tmp_path, monkeypatch):
+    """analyze.py RUNS writes into RUNS/figures, never into the repository's figures/ (the study's own are
+    regenerated with an explicit --out figures)."""
+    make_run(tmp_path / "runs", "point", "pearl", "short", 0, 0.5, [1] * 5)
+    monkeypatch.chdir(tmp_path)
+    assert analyze.main(["runs"]) == 0
+    assert (tmp_path / "runs" / "figures" / "verdicts.md").is_file() and not (tmp_path / "figures").exists()
+
+
 def test_seeds_option_selects_runs(tmp_path):
     runs = build_runs(tmp_path / "runs")
     out = tmp_path / "figures"
