@@ -716,8 +716,9 @@ class Run:
         bad = [key for key, value in losses.items() if not math.isfinite(value)]
         if not bad and not all(torch.isfinite(p).all() for p in self.state["agent"].parameters()):
             bad = ["network weight"]
-        if bad:
-            self.log(row)
+        if bad:  # the row is logged, but no checkpoint of the diverged state
+            self.rows.append(row)
+            write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
             sys.exit(f"error: non-finite {bad[0]} at iteration {iteration}; stopping (run folder {self.dir} kept)")
         return row
 
