@@ -178,12 +178,15 @@ def load_run(folder):
     if odd:
         return f"adaptation.npz array {odd[0]} has shape {adaptation[odd[0]].shape}, an unexpected last dimension"
     try:
-        with open(folder / "progress.csv", newline="") as file:
-            rows = list(csv.DictReader(file))
+        text = (folder / "progress.csv").read_text(encoding="utf-8")
+        rows = list(csv.DictReader(io.StringIO(text, newline="")))
     except (OSError, csv.Error, UnicodeDecodeError) as error:
         return f"progress.csv unreadable ({type(error).__name__})"
     if not rows:
         return "progress.csv is empty"
+    partial = [i for i, row in enumerate(rows) if None in row or None in row.values()]
+    if partial or not text.endswith("\n"):  # rows are written whole: a cut file would report a wrong cost
+        return f"progress.csv has a partial row (row {partial[0] if partial else len(rows) - 1})"
     try:
         cost = {key: float(rows[-1][key]) for key in ("env_steps", "wall_time_s")}
     except (KeyError, TypeError, ValueError):

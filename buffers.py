@@ -222,12 +222,17 @@ class MultiTaskBuffer:
 
     def __init__(self, num_tasks, memory="long", capacity=100_000):
         memory_rounds(memory)  # a ValueError for anything but a memory mode
-        if int(num_tasks) < 1 or int(capacity) < 1:
-            raise ValueError(f"num_tasks and capacity must be positive, got {num_tasks} and {capacity}")
+        for name, value in (("num_tasks", num_tasks), ("capacity", capacity)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise TypeError(f"{name} must be a positive integer, got {value!r}")
+            if value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
         self.memory = memory
         self.tasks = [TaskStorage(int(capacity)) for _ in range(int(num_tasks))]
 
-    def storage(self, task, n=1):
+    def storage(self, task, n=1, rng=None):
+        if rng is not None and not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
         if not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"batch size must be a positive integer, got {n!r}")
         if isinstance(task, bool) or not isinstance(task, (int, np.integer)):
@@ -241,11 +246,13 @@ class MultiTaskBuffer:
         self.storage(task).round += 1
 
     def add_trajectory(self, task, traj, for_inference=True):
+        if not isinstance(for_inference, (bool, np.bool_)):  # "False" would count as True
+            raise TypeError(f"for_inference must be a bool, got {for_inference!r}")
         self.storage(task).add(traj, bool(for_inference))
 
     def sample_transitions(self, task, n, rng):
         """RL batch: n transitions uniformly over the RL window (long, short: ALL stored transitions)."""
-        storage = self.storage(task, n)
+        storage = self.storage(task, n, rng)
         window = storage.rl_trajectories(self.memory)
         if storage.size == 0 or (window is not None and len(window[0]) == 0):
             raise ValueError(f"task {task}: no stored transitions in the {self.memory}-memory RL window")
@@ -256,13 +263,13 @@ class MultiTaskBuffer:
 
     def sample_context(self, task, n, rng):
         """Inference batch: n transitions from the window (uniformly for a 0/1 window), in collection order."""
-        storage = self.storage(task, n)
+        storage = self.storage(task, n, rng)
         return storage.gather(storage.sample_from(*self.nonempty_window(task), n, rng))
 
     def sample_trajectories(self, task, n, rng):
         """Inference batch: n whole trajectories from the window (equal lengths; drawn with probability
         proportional to their weights, uniformly for a 0/1 window), arrays [n, T, ...]."""
-        storage = self.storage(task, n)
+        storage = self.storage(task, n, rng)
         trajs, weights = self.nonempty_window(task)
         length = storage.common_length(trajs, task)
         if np.all(weights == weights[0]):

@@ -39,6 +39,8 @@ SHIFT_TASKS = tuple(range(0, 80, 4))  # the 20 train tasks whose representation 
 def derive_seed(run_seed, purpose, task=0, run=0, stream="env"):
     """A seed of its own for every (run seed, purpose, task, run, stream): SeedSequence mixes them all, so
     no two runs, purposes, tasks, test runs or streams share a random stream (seed + offset schemes overlap)."""
+    if any(isinstance(x, bool) or not isinstance(x, (int, np.integer)) for x in (run_seed, task, run)):
+        raise TypeError(f"run_seed, task and run must be integers, got {run_seed!r}, {task!r}, {run!r}")
     if purpose not in SEED_PURPOSES or stream not in SEED_STREAMS:
         raise ValueError(f"unknown seed purpose {purpose!r} or stream {stream!r}; expected one of "
                          f"{SEED_PURPOSES} and of {SEED_STREAMS}")
@@ -247,6 +249,8 @@ def make_test_envs(name, seed, purpose, runs):
     """The test-env set: one env per (test task, run), task-major (env i is task i // runs), each seeded
     by derive_seed(seed, purpose, task, run); purpose "eval" (periodic) or "test" (final test). Built
     anew for every evaluation, so every periodic evaluation of a run sees the same start states."""
+    if isinstance(runs, bool) or not isinstance(runs, (int, np.integer)) or runs < 1:
+        raise ValueError(f"runs must be a positive integer, got {runs!r}")
     test_envs = []
     for task in range(len(make_task_sets(name)[1])):
         for run in range(runs):

@@ -961,3 +961,18 @@ def test_results_tables_split_the_study_from_the_tuning_runs_and_name_each_depar
     assert text.count("<!-- table ") == 2 * 5 and "<!-- table tune-point: begin -->\n| algo | memory | seed |" in text
     analyze.write_results_tables(analyze.group_runs([]), tmp_path / "tables.md")
     assert not (tmp_path / "tables.md").exists()
+
+
+def test_a_truncated_progress_csv_is_skipped_with_its_reason(tmp_path, capsys):
+    """A progress.csv cut in its last row would report a wrong cost (env steps, wall time) as if finished."""
+    whole = make_run(tmp_path, "point", "pearl", "short", 0, 0.5, [1] * 5)
+    cut = make_run(tmp_path, "point", "pearl", "short", 1, 0.5, [1] * 5)
+    text = (cut / "progress.csv").read_bytes()
+    (cut / "progress.csv").write_bytes(text[:-6])  # the last row loses its end
+    fields = make_run(tmp_path, "point", "pearl", "short", 2, 0.5, [1] * 5)
+    lines = (fields / "progress.csv").read_text().splitlines()
+    (fields / "progress.csv").write_text("\n".join(lines[:-1] + [",".join(lines[-1].split(",")[:3])]) + "\n")
+    runs, skipped = analyze.load_runs(tmp_path)
+    assert [run["folder"] for run in runs] == [whole]
+    reasons = dict(skipped)
+    assert "partial row" in reasons[cut] and "partial row" in reasons[fields], reasons

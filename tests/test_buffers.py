@@ -297,9 +297,9 @@ def test_bad_memory_mode_and_sizes():
     """Constructor: unknown memory mode or non-positive sizes raise ValueError saying so."""
     with pytest.raises(ValueError, match="unknown memory mode 'medium'"):
         MultiTaskBuffer(2, memory="medium")
-    with pytest.raises(ValueError, match="must be positive"):
+    with pytest.raises(ValueError, match="must be a positive integer"):
         MultiTaskBuffer(0)
-    with pytest.raises(ValueError, match="must be positive"):
+    with pytest.raises(ValueError, match="must be a positive integer"):
         MultiTaskBuffer(2, capacity=0)
 
 
@@ -660,3 +660,25 @@ def test_state_dict_restores_the_buffer_exactly(memory):
         assert a.num_inference_transitions(task) == b.num_inference_transitions(task)
     with pytest.raises(ValueError, match="does not fit this buffer"):
         MultiTaskBuffer(4, memory=memory, capacity=2500).load_state_dict(a.state_dict())
+
+
+@pytest.mark.parametrize("make, error, fragment", [
+    (lambda: MultiTaskBuffer(2, capacity=float("inf")), TypeError, "capacity must be a positive integer"),
+    (lambda: MultiTaskBuffer(2.5), TypeError, "num_tasks must be a positive integer"),
+    (lambda: MultiTaskBuffer(True), TypeError, "num_tasks must be a positive integer"),
+])
+def test_sizes_that_are_not_integers_are_refused(make, error, fragment):
+    with pytest.raises(error, match=fragment):
+        make()
+
+
+def test_for_inference_and_rng_must_be_what_they_say():
+    """A string "False" would count as True, and a wrong rng fails deep inside numpy: both are refused."""
+    buf = MultiTaskBuffer(1)
+    traj = {"obs": np.zeros((4, 2), np.float32)}
+    with pytest.raises(TypeError, match="for_inference must be a bool"):
+        buf.add_trajectory(0, traj, for_inference="False")
+    buf.add_trajectory(0, traj, for_inference=np.bool_(True))  # numpy's bool is a bool
+    for sample in (buf.sample_transitions, buf.sample_context, buf.sample_trajectories):
+        with pytest.raises(TypeError, match="rng must be a numpy.random.Generator"):
+            sample(0, 2, np.random.RandomState(0))

@@ -584,3 +584,15 @@ def test_cheetah_builds_without_the_deprecated_settotalmass_and_keeps_its_masses
     for field in ("body_mass", "body_inertia", "dof_invweight0", "body_invweight0"):
         np.testing.assert_allclose(getattr(ours.model, field), getattr(raw.model, field), rtol=1e-12, atol=1e-12)
     raw.close()
+
+
+def test_seeds_and_run_counts_that_are_not_integers_are_refused():
+    """derive_seed(1.9) would silently be derive_seed(1); make_test_envs(runs=-1) an empty test set."""
+    for bad in (1.9, "1", True):
+        with pytest.raises(TypeError, match="must be integers"):
+            envs.derive_seed(bad, "train")
+    with pytest.raises(TypeError, match="must be integers"):
+        envs.derive_seed(1, "train", task=0.5)
+    for runs in (0, -1, 1.5):
+        with pytest.raises(ValueError, match="runs must be a positive integer"):
+            envs.make_test_envs("point", 0, "test", runs)
