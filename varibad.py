@@ -563,9 +563,13 @@ def resolve(p, argv):
             p.error(f"{mode} uses the recorded settings; {', '.join(refused)} would be ignored "
                     f"(it takes only {', '.join(OWN_FLAGS[mode])})")
         path = Path(first.resume) / "checkpoint.pt" if first.resume else Path(first.eval_only)
-        if not path.is_file():
-            p.error(f"{mode}: {path} " + ("is not a file" if path.exists() else "does not exist") +
-                    (" (a run stopped before its first checkpoint starts again)" if first.resume else ""))
+        try:
+            found = "is a file" if path.is_file() else "is not a file" if path.exists() else "does not exist"
+        except OSError as error:  # e.g. a name longer than the OS allows
+            found = f"is not usable ({error.strerror})"
+        if found != "is a file":
+            p.error(f"{mode}: {path} {found}" + (" (a run stopped before its first checkpoint starts again)"
+                                                 if first.resume else ""))
         try:  # weights_only: tensors and plain data only, so opening a file cannot run code
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
@@ -669,11 +673,15 @@ class Run:
 
     def __enter__(self):
         self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
-        if self.checkpoint is None:
-            self.dir = make_run_dir(self.p, self.args)
-        else:
-            self.dir = Path(self.args.resume)
-            self.restore(self.checkpoint)
+        try:
+            if self.checkpoint is None:
+                self.dir = make_run_dir(self.p, self.args)
+            else:
+                self.dir = Path(self.args.resume)
+                self.restore(self.checkpoint)
+        except BaseException as error:  # __exit__ is not called for __enter__: its one line, its handlers
+            self.__exit__(type(error), error, None)
+            raise
         last = self.rows[-1] if self.rows else {}  # a resumed run's clocks go on from its last row
         self.clocks = time.time() - last.get("wall_time_s", 0.0), time.process_time() - last.get("cpu_time_s", 0.0)
         return self
@@ -729,10 +737,11 @@ class Run:
         print(f"iter {self.done}/{self.args.iterations} | env steps {row['env_steps']} | "
               f"{row['env_steps'] / elapsed:.0f} steps/s | eval return/ep {' '.join(last_eval) or '-'} | "
               f"ETA {elapsed / self.done * left / 60:.1f} min", flush=True)
-        if self.done % self.args.checkpoint_every == 0 or self.done == self.args.iterations or self.signum:
+        stopping = self.signum  # read once: a signal from here on stops the run after the next iteration
+        if self.done % self.args.checkpoint_every == 0 or self.done == self.args.iterations or stopping:
             self.save()
-        if self.signum is not None:
-            raise Stop(f"interrupted by {signal.Signals(self.signum).name}", 128 + self.signum)
+        if stopping:
+            raise Stop(f"interrupted by {signal.Signals(stopping).name}", 128 + stopping)
 
     def save(self):
         """checkpoint.pt: everything the rest of the run depends on. Evaluation keeps no state between calls
@@ -831,6 +840,8 @@ def eval_only(p, args, checkpoint):
     except (TypeError, ValueError, RuntimeError) as error:  # weights that do not fit the recorded config
         p.error(f"--eval-only: {source} does not match the network built from its config ({type(error).__name__})")
     path = source.parent / f"adaptation_eval_{time.time_ns()}.npz"
+    if args.out is None and not os.access(source.parent, os.W_OK):  # before the test, which takes minutes
+        p.error(f"--eval-only: cannot write beside {source}; --out DIR writes a run folder there")
     if args.out is not None:
         if not (source.parent / "progress.csv").is_file():
             p.error(f"--eval-only --out: no progress.csv beside {source} (a run folder for analyze.py needs it)")

@@ -223,3 +223,14 @@ def test_how_often_a_run_checkpoints_never_changes_it(algo, tmp_path):
     often = algo.main(argv(algo, tmp_path / "often", 4, "--checkpoint-every", "1"))
     rarely = algo.main(argv(algo, tmp_path / "rarely", 4, "--checkpoint-every", "1000"))
     assert_same_run(often, rarely)
+
+
+@ALGOS
+def test_a_failed_start_restores_the_signal_handlers(algo, tmp_path, capsys):
+    """A run that cannot start (here: --out is a file) ends in one line and leaves Ctrl-C as it was."""
+    (tmp_path / "a_file").write_text("")
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(SystemExit) as stop:
+        algo.main(argv(algo, tmp_path / "a_file", 2))
+    assert stop.value.code == 2 and "is not a directory" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGINT) is before

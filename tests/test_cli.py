@@ -205,7 +205,8 @@ def test_eval_only_rejects_files_that_are_not_checkpoints(algo, checkpoints, tmp
     torch.save({"algo": algo.__name__, "model": {}}, no_record)
     for path, fragment in [(text, "not a readable checkpoint"), (truncated, "not a readable checkpoint"),
                            (code, "not a readable checkpoint"), (a_list, f"not a {algo.__name__}.py checkpoint"),
-                           (no_record, f"not a {algo.__name__}.py checkpoint"), (tmp_path, "is not a file")]:
+                           (no_record, f"not a {algo.__name__}.py checkpoint"), (tmp_path, "is not a file"),
+                           (tmp_path / ("x" * 256), "is not usable (File name too long)")]:
         expect_usage_error(algo, ["--eval-only", str(path)], capsys, fragment)
     # The recorded command line is parsed like a typed one: an edited record fails as the typed flag would.
     for flag, value, fragment in [("--hidden", "32", "does not match the network"),
