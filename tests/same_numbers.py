@@ -1,6 +1,6 @@
 """Check that a change changes no number: run the same commands with two copies of the code and compare.
 
-    python tests/same_numbers.py OLD_CODE_DIR NEW_CODE_DIR [--out DIR] [--quick]
+    python tests/same_numbers.py OLD_CODE_DIR NEW_CODE_DIR [--out DIR] [--only point cheetah ant]
 
 Each copy runs every command below in its own folder (point: 12 iterations, stopped by SIGTERM after 6,
 which checkpoints, and resumed; cheetah and ant: 3 iterations). Every progress.csv column except the
