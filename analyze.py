@@ -1,44 +1,21 @@
-"""Figures, tables and a study plan from run folders (their format: results/README.md).
+"""Figures, tables and a study plan from run folders (their format: results/README.md; the outputs: README.md).
 
-    python analyze.py RUNS_DIR [--out RUNS_DIR/figures] [--seeds 0-9] [--all-figures] [--all-figures]
+    python analyze.py RUNS_DIR [--out RUNS_DIR/figures] [--seeds 0-9] [--all-figures]
     python analyze.py plan --env point --algo pearl varibad --memory long short --seeds 0-4 \
         [--results results] [-- FLAGS]
 
-Finds every run folder under RUNS_DIR (a directory holding config.json) and groups the runs across seeds by env,
-algo, memory and every other config value in which runs of the same env and algo differ (except the seed and
-bookkeeping such as --out or --threads), so that an ablation is never pooled with the default as if it were another
-seed; each group is named by the values in which it departs from today's defaults. Writes into --out:
-  training_curves.png     eval return, success (and the extra metric) against env steps, mean and std over seeds
-  adaptation.png          return, success (and the cheetah's speed error, the ant's final distance) per test episode
-  arm_<env>_<algo>_<arm>.png  an arm (a setting, or another memory) against the defaults it departs from
-  dial_<env>.png          the memory dial: adaptation and the representation shift against K
-  tsne_<env>.png          t-SNE of the final latents, PEARL's and VariBAD's side by side, with their latent order
-  paths_<env>.png         point, ant: every group's paths for the test goal of median success (the paper's Fig. 9-10)
-  behaviour_<env>_<algo>_<group>.png  only with --all-figures (no document shows them): the paths (point, ant) or
-                          velocity (cheetah) of three test goals
-  summary.md              the final test per episode as mean ± sample std over seeds, and every run
-  verdicts.md, dial.md    the computed verdicts of the paper's findings and of the memory dial
-  scorecard.md            the findings x envs, one word each, from verdicts.md
-  ant_study.md            the ant study's tables: final distance per seed, periodic evaluations
-  tables.md               the other tables RESULTS.md copies: per env a line per group and seed (seeds < 100), the
-                          dial's runs, the shift, and every tuning run (seeds >= 100)
-Success is "the goal region was reached" (point, ant) or "the velocity band was held over the episode's second
-half" (cheetah, whose mean |v - v*| there is the separate `speed_error`); the ant also gets `final_distance`, the
-distance to the goal at an episode's last step (standing still: 1). Half-written run folders are skipped with a
-message (reports go to stdout, errors to stderr). `plan` prints one command per (seed, env, algo, memory) cell that
-has no finished run under --results yet (one whose settings equal what the cell's command resolves to with today's
-defaults), for xargs, GNU parallel or a Slurm array.
+Runs of one env and algo are grouped across seeds by memory and by every config value in which they differ (the
+bookkeeping aside), so that an ablation is never pooled with the default; a group is named by its departure from
+today's defaults. `plan` prints a command for each (seed, env, algo, memory) cell without a finished run.
 """
 import argparse
 import contextlib
 import csv
-import errno
 import functools
 import hashlib
 import io
 import itertools
 import json
-import math
 import os
 import re
 import shlex
@@ -64,15 +41,13 @@ from envs import ENV_NAMES, GOAL_RADIUS, make_task_sets  # names, the goal disc 
 
 CHEETAH_DT = 0.05  # HalfCheetah-v5: frame_skip 5 x timestep 0.01 s
 SPEED_BAND = 0.5  # the cheetah's sparse bonus band |v - v*| <= 0.5 (envs.VELOCITY_BAND)
-# The metric an env adds to success and return, with its axis label.
-EXTRA_METRICS = {"cheetah": ("speed_error", "speed error |v - v*| (2nd half)"),
+EXTRA_METRICS = {"cheetah": ("speed_error", "speed error |v - v*| (2nd half)"),  # beside return and success
                  "ant": ("final_distance", "distance to the goal at the end")}
 METRIC_NAMES = {"success": "success", "returns": "return", "final_distance": "final distance",
                 "speed_error": "speed error", "latent_order": "latent order"}
-# Config fields that never make two runs different experiments (besides the seed); the evaluation sample sizes are
-# among them because evaluating never changes the training run (tested).
+# Config fields that never make two runs different experiments (besides the seed): evaluating never changes training.
 BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "resume", "checkpoint_every", "versions",
-               "command_line", "eval_every", "eval_runs", "final_runs"}
+               "command_line", "eval_every", "eval_runs", "final_runs", "trained_iterations"}
 PAPER_MEMORIES = ("long", "short")  # the paper's cells, at the defaults; every other group is an arm or on the dial
 TUNING_SEEDS = 100  # the defaults were tuned on seeds >= 100; the study's seeds lie below
 
@@ -90,7 +65,7 @@ def markdown_table(header, rows):
 
 
 def sample_std(values, axis=0):
-    """The spread over seeds everywhere in this file: the sample standard deviation (ddof 1), 0 for one seed."""
+    """The spread over seeds everywhere in this file: the sample std (ddof 1, NaN left out), 0 for one seed."""
     values = np.asarray(values, dtype=float)
     count = np.sum(np.isfinite(values), axis=axis)
     centred = values - np.nanmean(values, axis=axis, keepdims=True)
@@ -110,13 +85,11 @@ def episode_means(runs, key):
     return np.array([m[:episodes] for m in means])
 
 
-def is_oracle(key):
-    """A group of `pearl.py --oracle` runs: the ceiling, which knows the task instead of inferring it."""
+def is_oracle(key):  # a group of `pearl.py --oracle` runs: the ceiling, which knows the task instead of inferring it
     return "oracle=True" in key[3].split()
 
 
-def is_retest(run):
-    """A `--eval-only` run: a retest of a saved model, whose progress.csv is a copy of its training run's."""
+def is_retest(run):  # an `--eval-only` retest of a saved model: its progress.csv is a copy of its training run's
     return bool(run["config"]["eval_only"])
 
 
@@ -125,7 +98,7 @@ def is_dial(memory):
 
 
 def dial_position(memory):
-    """Where a memory sits on the dial of rounds kept: K for last-K (short: 1), long after every K."""
+    """Where a memory sits on the dial of rounds kept: last-K at K (short: 1), long after every K, other modes last."""
     try:
         kept = memory_rounds(memory)
     except ValueError:  # a mode an assignment added to buffers.py under another name
@@ -139,21 +112,22 @@ def load_run(folder):
     try:
         config = json.loads((folder / "config.json").read_text())
         env, algo, memory, seed = (config[key] for key in ("env", "algo", "memory", "seed"))
-    except (OSError, ValueError, TypeError) as error:
+    except (OSError, ValueError, TypeError, KeyError) as error:
         return f"config.json unreadable ({type(error).__name__})"
-    except KeyError as error:
-        return f"config.json lacks the key {error}"
     for key, kind, allowed in (("env", str, ENV_NAMES), ("algo", str, ("pearl", "varibad")), ("memory", str, None),
                                ("seed", int, None), ("episodes_per_task", int, None)):  # the fields computed with
         value = config.get(key, 1)
         if type(value) is not kind or (allowed and value not in allowed) or (kind is int and value < 0):
             expected = f"one of {', '.join(allowed)}" if allowed else "an integer >= 0" if kind is int else "a string"
             return f"config.json has {key} = {json.dumps(value)[:40]}, expected {expected}"
-    if not (folder / "adaptation.npz").is_file():
-        return "no adaptation.npz"
+    if config.get("trained_iterations", config.get("iterations")) != config.get("iterations"):
+        return f"a partial retest: its agent trained {config['trained_iterations']} of {config.get('iterations')} " \
+            "iterations"
     try:
         with np.load(folder / "adaptation.npz") as data:
             adaptation = {key: data[key] for key in data.files}
+    except FileNotFoundError:
+        return "no adaptation.npz"
     except Exception as error:  # noqa: BLE001  (not a zip, truncated, corrupt member, pickled objects, ...)
         return f"adaptation.npz unreadable ({type(error).__name__}: not a complete .npz file)"
     required = ["returns", "success", "latents", "tasks", "positions"] + ["speed_error"] * (env == "cheetah")
@@ -199,31 +173,25 @@ def load_run(folder):
 
 
 def read_eval_rows(rows):
-    """The evaluation rows of progress.csv as arrays: steps, iteration (1-based), wall_time_s and cpu_time_s [n],
-    and [n, episodes] for every metric it logs: returns, success and the env's extra one."""
+    """progress.csv's evaluation rows as arrays: its clocks [n], and [n, episodes] for every metric it logs."""
     episodes = sum(1 for column in rows[0] if column and column.startswith("eval_return_ep"))
     metrics = {"returns": "return", "success": "success"}
     metrics.update({c[5:-4]: c[5:-4] for c in rows[0] if c and c.startswith("eval_") and c.endswith("_ep1")
                     and c[5:-4] not in ("return", "success")})
     clocks = dict(steps="env_steps", iteration="iteration", wall_time_s="wall_time_s", cpu_time_s="cpu_time_s")
-    found = defaultdict(list)
+    evals = []
     for row in rows:
-        try:  # the rows without an evaluation have empty cells
-            values = {key: [float(row[f"eval_{name}_ep{k + 1}"]) for k in range(episodes)]
-                      for key, name in metrics.items()}
-            values.update({key: float(row[column]) for key, column in clocks.items()})
-        except (KeyError, TypeError, ValueError):
-            continue
-        for key, value in values.items():
-            found[key].append(value)
-    curve = {key: np.array(found[key]) for key in clocks}
-    curve["iteration"] = curve["iteration"] + 1
-    return {**curve, **{key: np.array(found[key]).reshape(len(curve["steps"]), episodes) for key in metrics}}
+        with contextlib.suppress(KeyError, TypeError, ValueError):  # the rows without an evaluation have empty cells
+            evals.append({key: [float(row[f"eval_{name}_ep{k + 1}"]) for k in range(episodes)]
+                          for key, name in metrics.items()} | {key: float(row[name]) for key, name in clocks.items()})
+    curve = {key: np.array([values[key] for values in evals]).reshape(len(evals), episodes) for key in metrics}
+    curve.update({key: np.array([values[key] for values in evals]) for key in clocks})
+    curve["iteration"] = curve["iteration"] + 1  # progress.csv counts from 0
+    return curve
 
 
-# What analyze.py asks an algorithm script, in a child process: it reads run folders and never imports an algorithm
-# file itself (nor torch). The child gets a JSON list of command lines and prints, as JSON on its last line, an
-# answer per command line: the settings it resolves to, or the script's error.
+# What analyze.py asks an algorithm script in a child process (analyze.py itself never imports one, nor torch): for
+# each command line of a JSON list, the settings it resolves to or the script's error, as JSON on the last line.
 ASK_SCRIPT = """import contextlib, io, json, sys
 import {algo} as script
 answers = []
@@ -266,13 +234,8 @@ BEFORE_THE_FLAG = {"sample_test_actions": False, "refresh_every": 1}
 
 
 def fill_in_older_run(config, adaptation=None, rows=()):
-    """Every branch for run folders from before a change, in one place: what such a folder lacks, filled in with
-    what its run had (an unfinished run, for plan, has its config alone):
-      config.json, a flag added since: BEFORE_THE_FLAG, else the flag's default today (critic_lr: --lr's,
-        hidden_layers: 2), so that grouping, departures and plan all read one complete config;
-      progress.csv, the CPU time: NaN ("–" in the tables; the clocks fall back to the wall time);
-      adaptation.npz, the ant's final_distance: the distance of the paths' last points to the goal;
-      adaptation.npz, the shift's second training-style draw: NaN latents (no noise floor)."""
+    """Every branch for run folders from before a change: a flag added since, the CPU time, the ant's final distance
+    and the shift's noise floor, filled in with what the run had (for plan, an unfinished run's config alone)."""
     defaults = script_defaults(config["algo"])[config["env"]]
     for key in sorted(defaults.keys() - config.keys()):  # by name: departures reads alike whatever the flags' order
         config[key] = BEFORE_THE_FLAG.get(key, defaults[key])
@@ -300,9 +263,8 @@ def load_runs(runs_dir, wanted_seeds=None):
 
 
 def group_runs(runs):
-    """{(env, algo, memory, setting): runs sorted by seed}. Runs of one env and algo that differ in a config value
-    (bookkeeping and the seed aside) are in different groups; `setting` names the values in which a group departs
-    from the flag's default (where no run holds it: from the value most runs hold), e.g. "stale_beliefs=True"."""
+    """{(env, algo, memory, setting): runs sorted by seed}; `setting` names the config values (bookkeeping and the
+    seed aside) in which a run departs from the flag's default (where no run holds it: from the most common value)."""
     families, groups = defaultdict(list), defaultdict(list)
     for run in runs:
         families[(run["env"], run["algo"])].append(run)
@@ -313,18 +275,21 @@ def group_runs(runs):
         for key, counts in values.items():
             default, tied = json.dumps(script_defaults(algo)[env].get(key)), [v for v, n in counts if n == counts[0][1]]
             common[key] = default if default in dict(counts) else tied[0] if len(tied) == 1 else None
-        for run in members:
-            setting = " ".join(f"{key}={run['config'].get(key)}" for key in keys
-                               if len(values[key]) > 1 and json.dumps(run["config"].get(key)) != common[key])
+        placed = [(run, " ".join(f"{key}={run['config'].get(key)}" for key in keys
+                                 if len(values[key]) > 1 and json.dumps(run["config"].get(key)) != common[key]))
+                  for run in members]
+        trained = {(run["memory"], setting, run["seed"]) for run, setting in placed if not is_retest(run)}
+        for run, setting in placed:
+            if is_retest(run) and (run["memory"], setting, run["seed"]) in trained:
+                setting = f"{setting} retest".strip()  # the same test of a run in the group: not another seed
             groups[(env, algo, run["memory"], setting)].append(run)
     return {key: sorted(members, key=lambda run: (run["seed"], str(run["folder"])))
             for key, members in sorted(groups.items())}
 
 
 # ============================================================================= 2. figures
-# The main figures show the paper's cells (both algorithms x long / short at the defaults, and the oracle ceiling):
-# a colour per algorithm, a line style and marker per memory. Every other group is an arm, drawn in its own figure
-# against the defaults of its algorithm.
+# The main figures show the paper's cells (long and short at the defaults, the oracle ceiling): a colour per
+# algorithm, a line style and marker per memory. Every other group is an arm, in its own figure against the defaults.
 ALGO_COLOURS, ARM_COLOUR = {"pearl": "tab:blue", "varibad": "tab:red"}, "tab:green"
 LINE_STYLES = ("-", "--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1)), (0, (1, 3)), (0, (8, 2, 2, 2)))
 MARKERS = "osD^vP*"  # 7 markers against 8 line styles: 56 memories before a (style, marker) pair repeats
@@ -345,7 +310,7 @@ def style(key, memories, colour=None):
     if is_oracle(key):  # one look for the ceiling, whatever its memory
         return dict(color="black", linestyle=(0, (1, 1)), marker="*")
     i = (list(MEMORY_MODES) + sorted(set(memories) - set(MEMORY_MODES), key=dial_position)).index(key[2])
-    return dict(color=colour or ALGO_COLOURS.get(key[1], "tab:gray"), linestyle=LINE_STYLES[i % len(LINE_STYLES)],
+    return dict(color=colour or ALGO_COLOURS[key[1]], linestyle=LINE_STYLES[i % len(LINE_STYLES)],
                 marker=MARKERS[i % len(MARKERS)])
 
 
@@ -375,12 +340,6 @@ def figure_legend(fig, axes):
                    ncols=1 + (len(entries) > 4))
 
 
-def paper_cells(groups):
-    """The groups of the main figures: long and short memory at the defaults, and the oracle ceiling."""
-    return {key: runs for key, runs in groups.items()
-            if (key[2] in PAPER_MEMORIES and not key[3]) or key[3] == "oracle=True"}
-
-
 def arms(groups):
     """(env, algo, arm name, the arm's groups, the default groups it is drawn against) for every group that is not a
     paper cell: a setting (against the defaults of the same memories) or another memory (against long and short)."""
@@ -403,31 +362,36 @@ def env_metrics(env):
     return [("returns", "return"), ("success", success)] + ([EXTRA_METRICS[env]] if env in EXTRA_METRICS else [])
 
 
-def mean_over_seeds(curves):
-    """Mean and std over seeds of (x, y) curves on the union of their x; a seed counts where it has data."""
-    grid = np.unique(np.concatenate([x for x, _ in curves]))
-    values = np.full((len(curves), len(grid)), np.nan)
-    for i, (x, y) in enumerate(curves):
-        inside, order = (grid >= x.min()) & (grid <= x.max()), np.argsort(x)
-        values[i, inside] = np.interp(grid[inside], x[order], y[order])
-    return grid, np.nanmean(values, axis=0), sample_std(values)
-
-
-def draw_curves(ax, members, metric, styles, seed_counts=True):
-    """Periodic evaluation of `metric` (mean over the 5 episodes) against env steps, mean ± std over seeds."""
-    for key, runs in members:
-        curves = [run["curve"] for run in runs if len(run["curve"]["steps"]) and metric in run["curve"]]
-        if curves:  # else no evaluation rows yet, or a progress.csv from before the metric was logged
-            grid, mean, std = mean_over_seeds([(c["steps"], c[metric].mean(axis=1)) for c in curves])
-            kwargs = dict(styles[key], markersize=4, markevery=max(1, len(grid) // 6))
-            ax.plot(grid, mean, label=group_label(key, 75) + f" ({count_seeds(len(curves))})" * seed_counts, **kwargs)
-            ax.fill_between(grid, mean - std, mean + std, color=kwargs["color"], alpha=0.15, linewidth=0)
-    ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e6:g}M" if abs(x) >= 1e6 else f"{x / 1e3:g}k" if x else "0")
-    ax.set_xlabel("env steps")
+def finish_axis(ax, metric, label, xlabel, prefix=""):
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(prefix + label, fontsize=8 if len(label) > 25 else None)
+    if metric == "success":
+        ax.set_ylim(-0.05, 1.05)
     ax.grid(alpha=0.3)
 
 
-def draw_adaptation(ax, members, metric, styles, seed_counts=True):
+def draw_curves(ax, members, metric, label, styles, seed_counts=True):
+    """Periodic evaluation of `metric` (mean over the episodes) against env steps, mean ± std over seeds on the union
+    of the seeds' steps (a seed counts where it has data)."""
+    for key, runs in members:
+        curves = [run["curve"] for run in runs if len(run["curve"]["steps"]) and metric in run["curve"]]
+        if not curves:  # no evaluation rows yet, or a progress.csv from before the metric was logged
+            continue
+        grid = np.unique(np.concatenate([curve["steps"] for curve in curves]))
+        values = np.full((len(curves), len(grid)), np.nan)
+        for i, curve in enumerate(curves):
+            x, y = curve["steps"], curve[metric].mean(axis=1)
+            inside, order = (grid >= x.min()) & (grid <= x.max()), np.argsort(x)
+            values[i, inside] = np.interp(grid[inside], x[order], y[order])
+        mean, std = np.nanmean(values, axis=0), sample_std(values)
+        kwargs = dict(styles[key], markersize=4, markevery=max(1, len(grid) // 6))
+        ax.plot(grid, mean, label=group_label(key, 75) + f" ({count_seeds(len(curves))})" * seed_counts, **kwargs)
+        ax.fill_between(grid, mean - std, mean + std, color=kwargs["color"], alpha=0.15, linewidth=0)
+    ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1e6:g}M" if abs(x) >= 1e6 else f"{x / 1e3:g}k" if x else "0")
+    finish_axis(ax, metric, label, "env steps", prefix="eval ")
+
+
+def draw_adaptation(ax, members, metric, label, styles, seed_counts=True):
     """The final test's `metric` per episode, mean over seeds with the std as error bars. Where a VariBAD cell drawn
     here trained on fewer episodes than the test has, its trained horizon is shaded: its later beliefs are past it."""
     episodes = max(episode_means(runs, "returns").shape[1] for _, runs in members)
@@ -440,18 +404,12 @@ def draw_adaptation(ax, members, metric, styles, seed_counts=True):
         ax.errorbar(x, per_seed.mean(axis=0), yerr=sample_std(per_seed), capsize=3,
                     label=group_label(key, 75) + f" ({count_seeds(len(runs))})" * seed_counts, **styles[key])
     ax.set_xticks(range(1, episodes + 1))
-    ax.set_xlabel("episode of the test run")
-    ax.grid(alpha=0.3)
+    finish_axis(ax, metric, label, "episode of the test run")
 
 
-def label_axis(ax, metric, label, prefix=""):
-    ax.set_ylabel(prefix + label, fontsize=8 if len(label) > 25 else None)
-    if metric == "success":
-        ax.set_ylim(-0.05, 1.05)
-
-
-def plot_by_env(groups, path, draw, title, prefix=""):
-    """One column per env in the paper's order, one row per metric; the columns' titles give the seeds per cell."""
+def plot_by_env(groups, path, training):
+    """The paper's Fig. 4-5 (training: the periodic evaluation) or Fig. 8 (the final test per episode): a column per
+    env in the paper's order, a row per metric; the columns' titles give the seeds per cell."""
     envs = sorted({key[0] for key in groups}, key=ENV_NAMES.index)
     styles = {key: style(key, [k[2] for k in groups]) for key in groups}
     rows = max(len(env_metrics(env)) for env in envs)
@@ -460,8 +418,7 @@ def plot_by_env(groups, path, draw, title, prefix=""):
     for col, env in enumerate(envs):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
         for ax, (metric, label) in zip(axes[:, col], env_metrics(env)):
-            draw(ax, members, metric, styles, seed_counts=False)
-            label_axis(ax, metric, label, prefix)
+            (draw_curves if training else draw_adaptation)(ax, members, metric, label, styles, seed_counts=False)
         for ax in axes[len(env_metrics(env)):, col]:
             ax.axis("off")
         counts = sorted({len(runs) for _, runs in members})
@@ -470,20 +427,9 @@ def plot_by_env(groups, path, draw, title, prefix=""):
         if not axes[0, col].lines:
             axes[0, col].text(0.5, 0.5, "no evaluation rows yet", transform=axes[0, col].transAxes, ha="center")
     figure_legend(fig, axes[0])
-    fig.suptitle(title)
+    fig.suptitle("Training: periodic evaluation on the test tasks (mean over episodes; mean ± sample std over seeds)"
+                 if training else "Final adaptation test: mean over tasks and runs, error bars = sample std over seeds")
     save(fig, path)
-
-
-def plot_training_curves(groups, path):
-    """The paper's Fig. 4-5: periodic evaluation (return, success, the extra metric) against env steps."""
-    plot_by_env(groups, path, draw_curves, "Training: periodic evaluation on the test tasks (mean over episodes; "
-                "mean ± sample std over seeds)", prefix="eval ")
-
-
-def plot_adaptation(groups, path):
-    """The paper's Fig. 8: the final test's return, success (and the extra metric) per test episode."""
-    plot_by_env(groups, path, draw_adaptation, "Final adaptation test: mean over tasks and runs, error bars = sample "
-                "std over seeds")
 
 
 def plot_arm(groups, env, algo, name, members, base, out):
@@ -498,10 +444,8 @@ def plot_arm(groups, env, algo, name, members, base, out):
     metrics = env_metrics(env)
     fig, axes = plt.subplots(2, len(metrics), figsize=(4.3 * len(metrics), 6.2), squeeze=False, layout="constrained")
     for col, (metric, label) in enumerate(metrics):
-        draw_adaptation(axes[0, col], chosen, metric, styles)
-        draw_curves(axes[1, col], trained, metric, styles)
-        label_axis(axes[0, col], metric, label)
-        label_axis(axes[1, col], metric, label, prefix="eval ")
+        draw_adaptation(axes[0, col], chosen, metric, label, styles)
+        draw_curves(axes[1, col], trained, metric, label, styles)
     figure_legend(fig, axes[0])
     fig.suptitle(f"{env} / {algo}: the arm {name} (green) against the defaults\ntop: final adaptation test per "
                  "episode; bottom: periodic evaluation during training"
@@ -513,33 +457,31 @@ def plot_memory_dial(groups, out):
     """Per env with last-K runs at the defaults: the main metric over the 5 test episodes and the final test's
     representation shift against K (dial_points), mean and 95% t interval over the seeds, a line per algorithm."""
     for env in sorted({key[0] for key in groups if is_dial(key[2]) and not key[3]}):
-        dials = {algo: dial_points(groups, env, algo) for algo in ALGO_COLOURS}
-        dials = {algo: (all_at, points) for algo, (all_at, points) in dials.items() if points}
+        dials = {algo: dial for algo in ALGO_COLOURS if (dial := dial_points(groups, env, algo))[1]}
         if not dials:  # no long runs yet: nothing to place "all" by
             continue
         metric = "returns" if env == "cheetah" else "success"
+        held_at = sorted({all_at for all_at, _ in dials.values()})  # "all": the rounds a task holds, per algorithm
+        finite = sorted({k for _, points in dials.values() for rows in points.values() for k, *_ in rows}
+                        - set(held_at))
+        held = ", ".join(f"{algo} {all_at:.1f}" for algo, (all_at, _) in dials.items())
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), layout="constrained")
         panels = ((1, f"{METRIC_NAMES[metric]} (episodes 1-5)", (-0.02, 1.02) if metric == "success" else (None, None)),
                   (2, "shift (between-task spreads)", (0, None)))
         for ax, (column, ylabel, limits) in zip(axes, panels):
             for algo, (_, points) in dials.items():
                 by_k = defaultdict(list)
-                for row in (row for rows in points.values() for row in rows):
-                    if np.isfinite(row[column]):  # a run from before the shift was measured has none
-                        by_k[row[0]].append(row[column])
-                if not by_k:
-                    continue
-                xs = sorted(by_k)
-                bands = np.array([t_interval(by_k[k]) if np.std(by_k[k]) > 0 else [np.mean(by_k[k])] * 3 for k in xs])
-                ax.plot(xs, bands[:, 0], marker="o", color=ALGO_COLOURS[algo], label=algo)
-                ax.fill_between(xs, bands[:, 1], bands[:, 2], color=ALGO_COLOURS[algo], alpha=0.15, linewidth=0)
-            finite = sorted({row[0] for _, points in dials.values() for rows in points.values() for row in rows}
-                            - {all_at for all_at, _ in dials.values()})
-            held_at = sorted({all_at for all_at, _ in dials.values()})  # "all": the rounds a task holds, per algorithm
+                for row in (row for rows in points.values() for row in rows if np.isfinite(row[column])):
+                    by_k[row[0]].append(row[column])  # a run from before the shift was measured has none
+                if by_k:
+                    xs = sorted(by_k)
+                    bands = np.array([t_interval(by_k[k]) if np.std(by_k[k]) > 0 else [np.mean(by_k[k])] * 3
+                                      for k in xs])
+                    ax.plot(xs, bands[:, 0], marker="o", color=ALGO_COLOURS[algo], label=algo)
+                    ax.fill_between(xs, bands[:, 1], bands[:, 2], color=ALGO_COLOURS[algo], alpha=0.15, linewidth=0)
             ax.set_xscale("log", base=2)
             ax.set_xticks(finite + held_at, [f"{k:g}" for k in finite] + [""] * (len(held_at) - 1) + ["all"])
             ax.minorticks_off()
-            held = ", ".join(f"{algo} {all_at:.1f}" for algo, (all_at, _) in dials.items())
             ax.set_xlabel("K: latest collection rounds in the inference window\n"
                           f"(all: the rounds a task holds, {held})")
             ax.set_ylabel(ylabel)
@@ -584,9 +526,8 @@ def plot_tsne(groups, out):
 
 
 def draw_episodes(ax, adaptation, task, env, goal_in_title=True):
-    """Run 0's test episodes of one task. Point, ant: the xy paths, the semicircle of goals and the goal disc, and per
-    episode the success and the distance to the goal at the end (the goal's angle unless the figure's title gives
-    it). Cheetah: the forward velocity (finite differences of x) against time, with the target band."""
+    """Run 0's test episodes of one task: the xy paths with the goal disc (point, ant), or the forward velocity
+    against time with the target band (cheetah); the title names each episode's success and distance (or error)."""
     paths = adaptation["positions"][task, 0]
     colours = plt.cm.plasma(np.linspace(0, 0.85, len(paths)))
     if env == "cheetah":
@@ -633,17 +574,15 @@ def plot_behaviour(groups, out, num_tasks=3):
 
 
 def plot_goal_paths(groups, out):
-    """The paper's Fig. 9-10: the test episodes of every group of an env (lowest seed, run 0) for one typical test
-    goal, a row per algorithm. Typical: the goal of median success (the drawn seeds' success over their test runs
-    and episodes, mean over the groups); among goals of equal success, the one of median angle."""
+    """The paper's Fig. 9-10: every group's test episodes (lowest seed, run 0) for the goal of median success (mean
+    over the groups; among equal ones, of median angle), a row per algorithm."""
     for env in sorted({key[0] for key in groups} - {"cheetah"}):
         members = [(key, runs) for key, runs in groups.items() if key[0] == env]
         angles = task_parameter(members[0][1][0]["adaptation"]["tasks"], env)[0]
         success = np.mean([runs[0]["adaptation"]["success"].mean(axis=(1, 2)) for _, runs in members], axis=0)
         by_angle = np.argsort(angles)
         task = by_angle[np.argsort(success[by_angle], kind="stable")[len(angles) // 2]]
-        algos = sorted({key[1] for key, _ in members})
-        rows = [[(key, runs) for key, runs in members if key[1] == algo] for algo in algos]
+        rows = [[(key, runs) for key, runs in members if key[1] == algo] for algo in sorted({k[1] for k, _ in members})]
         columns = max(len(row) for row in rows)
         fig, axes = plt.subplots(len(rows), columns, figsize=(3 * columns, 3.3 * len(rows)), squeeze=False,
                                  layout="constrained")  # small panels: the tuning store has one per setting
@@ -668,8 +607,7 @@ def task_parameter(tasks, env):
 
 
 def final_latents(latents, tasks, env):
-    """A run's final latents [tasks, runs, latent] as points [tasks * runs, latent] with their task's parameter,
-    leaving out latents that were not stored (NaN)."""
+    """A run's final latents [tasks, runs, latent] as points with their task's parameter, NaN (not stored) left out."""
     param, label = task_parameter(tasks, env)
     points, values = latents.reshape(-1, latents.shape[-1]), np.repeat(param, latents.shape[1])
     keep = np.isfinite(points).all(axis=1)
@@ -677,9 +615,8 @@ def final_latents(latents, tasks, env):
 
 
 def latent_order(latents, tasks, env, neighbours=10):
-    """How well a run's final latents sort its tasks, in the latent space the t-SNE embeds: 1 - (mean |task parameter
-    difference| to each latent's `neighbours` nearest latents) / (the same over all pairs). 1: neighbours share the
-    task; 0: chance."""
+    """How well the final latents sort the tasks: 1 - (mean |task parameter difference| to each latent's `neighbours`
+    nearest latents) / (the same over all pairs). 1: neighbours share the task; 0: chance."""
     points, values, _ = final_latents(latents, tasks, env)
     if len(points) <= neighbours:
         return float("nan")
@@ -693,33 +630,25 @@ def latent_order(latents, tasks, env, neighbours=10):
 
 
 def shift_measures(adaptation):
-    """The representation shift from a run's stored latents (results/README.md): per task the distance between its
-    training-style and test-time latents in units of the spread between tasks (the root-mean-square distance of the
-    training-style latents from their centre), its mean; the same between the two training-style draws, the noise
-    floor (NaN before the second draw); and the share of tasks whose test-time latent lies nearest their own
-    training-style latent (chance: 1/20)."""
+    """The shift (results/README.md): the distance of a task's test-time latent from its training-style one in
+    between-task spreads, the same between two training-style draws (the noise floor), the share nearest their own
+    task (chance 1/20) and the MMD²."""
     train, test = adaptation["shift_train_latents"], adaptation["shift_test_latents"]
-    spread = np.sqrt(((train - train.mean(0)) ** 2).sum(1).mean())
+    spread = np.sqrt(((train - train.mean(0)) ** 2).sum(1).mean())  # rms distance from the centre
     with np.errstate(divide="ignore", invalid="ignore"):  # a spread of 0: z ignores the task, NaN
         shift = float(np.mean(np.linalg.norm(train - test, axis=1) / spread))
         floor = float(np.mean(np.linalg.norm(train - adaptation["shift_floor_latents"], axis=1) / spread))
     nearest = np.argmin(((test[:, None] - train[None]) ** 2).sum(-1), axis=1)
-    return dict(shift=shift, floor=floor, own=float(np.mean(nearest == np.arange(len(train)))),
-                mmd=mmd_squared(train, test))
-
-
-def mmd_squared(train, test):
-    """MMD^2 between the training-style and the test-time latents: Gretton et al.'s (2012) unbiased estimate for
-    paired samples (no i = j terms, so no shift gives 0 and noise a little either side: it can be negative),
-    Gaussian kernel whose width is the median distance between training-style latents. It sees the
-    distribution of latents move, not tasks swapped among themselves."""
+    # MMD² of the training-style and test-time latents: Gretton et al.'s (2012) unbiased estimate for paired samples
+    # (no i = j terms: it can be negative), a Gaussian kernel as wide as the median training-style distance.
     pooled = np.concatenate([train, test]).astype(np.float64)
     squared, n = ((pooled[:, None] - pooled[None]) ** 2).sum(-1), len(train)
     width2 = np.median(squared[:n, :n][np.triu_indices(n, 1)]) or 1.0  # all latents equal: any width gives 0
     kernel = np.exp(-squared / (2 * width2))
-    off_diagonal = [(block.sum() - np.trace(block)) / (n * (n - 1))
-                    for block in (kernel[:n, :n], kernel[n:, n:], kernel[:n, n:])]
-    return float(off_diagonal[0] + off_diagonal[1] - 2 * off_diagonal[2])
+    aa, bb, ab = ((block.sum() - np.trace(block)) / (n * (n - 1)) for block in (kernel[:n, :n], kernel[n:, n:],
+                                                                                  kernel[:n, n:]))
+    return dict(shift=shift, floor=floor, own=float(np.mean(nearest == np.arange(len(train)))),
+                mmd=float(aa + bb - 2 * ab))
 
 
 def shift_values(runs):
@@ -730,9 +659,8 @@ def shift_values(runs):
 
 
 # ============================================================================= 4. verdicts and the dial
-# One protocol for every finding of the paper, as verdicts.md states it (write_verdicts): per seed a cell's metric
-# over the finding's episodes; two cells compared by the difference of their means, paired by seed within an
-# algorithm, Welch's t test between algorithms; one labelling rule (`label`) against declared margins.
+# One protocol for every finding of the paper, as verdicts.md states it (write_verdicts): two cells' per-seed values
+# compared by the difference of their means (paired within an algorithm, Welch between), one rule (`label`).
 CONFIDENCE = 0.95
 # The no-effect margins, declared before looking at the differences: a tenth of the success scale; a tenth of the
 # ant's 1.0 distance from start to goal; for the cheetah's return, 20 = 0.1 per step of the 200-step episode, a tenth
@@ -745,10 +673,7 @@ WINDOWS = ((1,), (2,), ALL_EPISODES, AFTER_THE_FIRST)  # the standard episode wi
 SOLVED = 0.1  # declared before looking: below this mean success over the row's episodes a cell fails the task
 POWER, SIMULATIONS = 0.8, 4000  # seeds to decide: the n at which 80% of simulated studies decide
 # The arms the findings compare besides the defaults: per algorithm, the config values in which their runs depart
-# from today's defaults (group_runs names their groups by them). RESULTS.md, "Where we differ": oyster's
-# posterior-heavy context for PEARL, BOReL's 5 rollouts per task and iteration and its stale beliefs for VariBAD.
-# The ant's CPU-hour study: the ant settings of the time before its defaults grew to a budget at which the ant walks
-# to its goals ("Ant-Semi-Circle"); its verdicts stay.
+# from today's defaults (RESULTS.md, "Where we differ"); the CPU-hour study: the ant's settings before its budget grew.
 ARMS = {
     "posterior context": {"pearl": dict(posterior_episodes=15, rl_episodes=0)},
     "5 rollouts": {"varibad": dict(initial_rollouts=5, rollouts_per_task=5)},
@@ -824,20 +749,14 @@ def t_interval(values):
     return float(np.mean(values)), float(interval.low), float(interval.high)
 
 
-def difference_interval(a, b, paired):
-    """The difference of means a - b and its CONFIDENCE t interval (scipy: ttest_rel / Welch's ttest_ind)."""
+def t_test(a, b, paired, margin):
+    """a - b, its CONFIDENCE t interval (scipy: ttest_rel, or Welch's ttest_ind) and the two p of the label's decision:
+    of a - b = 0 (two-sided) and of the equivalence test (twice the larger one-sided p against ±margin; 1 without)."""
     test = stats.ttest_rel(a, b) if paired else stats.ttest_ind(a, b, equal_var=False)
     interval = test.confidence_interval(CONFIDENCE)
-    return float(np.mean(a) - np.mean(b)), float(interval.low), float(interval.high)
-
-
-def decision_p(a, b, paired, margin):
-    """(p of a - b = 0, two-sided; p of the equivalence test: twice the larger one-sided p against -margin and
-    +margin, 1 without a margin): each below 0.05 exactly when the 95% interval decides as the label does."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     if paired:
-        d = a - b
-        difference, se, df = d.mean(), d.std(ddof=1) / np.sqrt(len(a)), len(a) - 1.0
+        difference, se, df = (a - b).mean(), (a - b).std(ddof=1) / np.sqrt(len(a)), len(a) - 1.0
     else:  # Welch-Satterthwaite
         v_a, v_b = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
         difference, se = a.mean() - b.mean(), np.sqrt(v_a + v_b)
@@ -846,7 +765,7 @@ def decision_p(a, b, paired, margin):
         zero = float(2 * stats.t.sf(abs(difference / se), df))
         equivalence = float(min(1.0, 2 * max(stats.t.sf((difference + margin) / se, df),
                                               stats.t.cdf((difference - margin) / se, df)))) if margin else 1.0
-    return zero, equivalence
+    return float(a.mean() - b.mean()), float(interval.low), float(interval.high), zero, equivalence
 
 
 def exact_p(a, b, paired):
@@ -858,9 +777,9 @@ def exact_p(a, b, paired):
         statistics, observed = np.abs(flips @ (a - b)) / len(a), abs(np.mean(a - b))
     else:
         pooled = np.concatenate([a, b])
-        in_a = np.zeros((math.comb(len(pooled), len(a)), len(pooled)), bool)
-        for row, chosen in enumerate(itertools.combinations(range(len(pooled)), len(a))):
-            in_a[row, list(chosen)] = True
+        chosen = np.array(list(itertools.combinations(range(len(pooled)), len(a))))  # every split: a's indices
+        in_a = np.zeros((len(chosen), len(pooled)), bool)
+        np.put_along_axis(in_a, chosen, True, axis=1)
         statistics, observed = np.abs(in_a @ pooled / len(a) - ~in_a @ pooled / len(b)), abs(a.mean() - b.mean())
     return float(np.mean(statistics >= observed - 1e-12))
 
@@ -878,35 +797,28 @@ def label(low, high, claim, sign, margin):
 
 
 def seeds_to_decide(a, b, paired, claim, sign, margin, most=100):
-    """The seeds per cell at which an inconclusive row would be decided with POWER: the smallest n at which that
-    share of SIMULATIONS studies, seeds drawn from normals with the observed means and sample stds (paired: of the
-    differences), gets a label other than inconclusive; None beyond `most`. The draws are fixed (seed 0) and the
-    studies of n + 1 seeds extend those of n, so the answer is the same on every run."""
+    """The seeds per cell at which POWER of SIMULATIONS studies (normal seeds with the observed means and sample stds;
+    paired: of the differences) decide an inconclusive row, None beyond `most`; fixed draws: the same on every run."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    draws_a, draws_b = np.random.default_rng(0).standard_normal((2, SIMULATIONS, most))
+    draws = np.random.default_rng(0).standard_normal((2, SIMULATIONS, most))
     n = np.arange(1, most + 1)
-
-    def mean_and_variance(mean, std, draws):  # of the first n draws of every study, for every n at once
-        values = mean + std * draws
-        means = np.cumsum(values, 1) / n
-        with np.errstate(divide="ignore", invalid="ignore"):  # n = 1 has no sample variance
-            return means, np.maximum(np.cumsum(values ** 2, 1) - n * means ** 2, 0) / (n - 1)  # >= 0: rounding
-
-    if paired:
-        difference, variance = mean_and_variance((a - b).mean(), (a - b).std(ddof=1), draws_a)
-        se, df = np.sqrt(variance / n), n - 1.0
-    else:
-        (mean_a, var_a), (mean_b, var_b) = (mean_and_variance(x.mean(), x.std(ddof=1), draws)
-                                            for x, draws in ((a, draws_a), (b, draws_b)))
-        difference, v_a, v_b = mean_a - mean_b, var_a / n, var_b / n
-        se = np.sqrt(v_a + v_b)
-        with np.errstate(divide="ignore", invalid="ignore"):
+    moments = []  # per cell, of the first n draws of every study, for every n at once: the mean, its variance
+    with np.errstate(divide="ignore", invalid="ignore"):  # n = 1 has no sample variance
+        for x, z in [(a - b, draws[0])] if paired else [(a, draws[0]), (b, draws[1])]:
+            values = x.mean() + x.std(ddof=1) * z
+            means = np.cumsum(values, 1) / n
+            moments.append((means, np.maximum(np.cumsum(values ** 2, 1) - n * means ** 2, 0) / (n - 1) / n))
+        if paired:
+            [(difference, v)] = moments
+            se, df = np.sqrt(v), n - 1.0
+        else:
+            (mean_a, v_a), (mean_b, v_b) = moments
+            difference, se = mean_a - mean_b, np.sqrt(v_a + v_b)
             df = (v_a + v_b) ** 2 / ((v_a ** 2 + v_b ** 2) / (n - 1))
-    with np.errstate(invalid="ignore"):
         half = stats.t.ppf(0.5 + CONFIDENCE / 2, df) * se
-        low, high = difference - half, difference + half
-        inside = (-margin <= low) & (high <= margin) if margin else False
-        decided = np.mean(inside | (low > 0) | (high < 0), axis=0)  # every label but inconclusive decides
+    low, high = difference - half, difference + half
+    inside = (-margin <= low) & (high <= margin) if margin else False
+    decided = np.mean(inside | (low > 0) | (high < 0), axis=0)  # every label but inconclusive decides
     later = [k for k in n[max(len(a), len(b)):] if decided[k - 1] >= POWER]
     return int(later[0]) if later else None
 
@@ -922,8 +834,7 @@ def comparison(runs_a, runs_b, paired, env, metric, episodes, claim):
                decide=None, p=None, exact=None)
     if min(len(a), len(b)) < 2 or not np.all(np.isfinite(a + b)):
         return dict(row, label="too few seeds" if min(len(a), len(b)) < 2 else "not finite")
-    difference, low, high = difference_interval(a, b, paired)
-    zero, equivalence = decision_p(a, b, paired, margin)
+    difference, low, high, zero, equivalence = t_test(a, b, paired, margin)
     verdict = label(low, high, claim, sign, margin)
     p = {"inconclusive": min(zero, equivalence), "not reproduced (below the margin)": equivalence}.get(
         verdict, equivalence if claim == "=" and verdict == "supported" else zero)
@@ -1058,11 +969,9 @@ def write_copied_table(lines, path):
     log(f"wrote {path}")
 
 
-# The memory dial (last-K runs at the defaults; short = 1, long = all, at the rounds a task holds): how adaptation
-# and the shift move along K, and whether the shift predicts adaptation, as dial.md states it (dial_table). The
-# paper's predictions: PEARL adapts worse and shifts more as K grows, VariBAD's belief is robust to K. The shift's
-# margin across the dial's range, in between-task spreads (0: the test-time latent where training put the task;
-# about 1.4: as far off as another task), was declared before any run of a K other than 1.
+# The memory dial (last-K runs at the defaults; short = 1, long = all, at the rounds a task holds), as dial.md states
+# it. The paper predicts that PEARL adapts worse and shifts more as K grows, VariBAD not. The shift's margin over the
+# dial's range (in between-task spreads; another task is about 1.4 off) was declared before any K other than 1 ran.
 SHIFT_MARGIN = 0.2
 DIAL_CLAIMS = {"pearl": {"adaptation": "<", "shift": ">"}, "varibad": {"adaptation": "=", "shift": "="}}
 
@@ -1100,12 +1009,12 @@ def dial_rows(groups):
         points = dial_points(groups, env, algo)[1]
         if not points:
             continue
-        claims = DIAL_CLAIMS.get(algo, {"adaptation": "=", "shift": "="})
         doublings = np.ptp([float(np.log2(k)) for seed_points in points.values() for k, *_ in seed_points])
         floored = any(np.isfinite(shift_measures(run["adaptation"])["floor"]) for key, runs in groups.items()
                       if key[:2] == (env, algo) and not key[3] for run in runs
                       if "shift_train_latents" in run["adaptation"])
         metric_margin = MARGINS["returns" if env == "cheetah" else "success"]
+        measured = []  # (quantity, claim, {seed: value}, margin, test)
         for what, column, margin in (("adaptation", 1, metric_margin / doublings),
                                      ("shift", 2, SHIFT_MARGIN / doublings)):  # the margin per doubling of K
             slopes = {}
@@ -1115,25 +1024,22 @@ def dial_rows(groups):
                 keep = np.isfinite(ys)
                 if keep.sum() >= 2 and np.ptp(xs[keep]) > 0:
                     slopes[seed] = float(np.polyfit(xs[keep], ys[keep], 1)[0])
-            if len(slopes) >= 2:
-                mean, low, high = t_interval(list(slopes.values()))
-                raw = " (raw shift: no run stored a noise floor)" if what == "shift" and not floored else ""
-                rows.append(dict(env=env, algo=algo, what=f"{what} per doubling of K", claim=claims[what],
-                                 values=list(slopes.values()), estimate=mean, low=low, high=high, margin=margin,
-                                 label=label(low, high, "=" if claims[what] == "=" else ">",
-                                             1 if claims[what] == ">" else -1, margin),
-                                 test=f"slope per seed, t interval over seeds {','.join(map(str, slopes))}{raw}"))
+            raw = " (raw shift: no run stored a noise floor)" if what == "shift" and not floored else ""
+            measured.append((f"{what} per doubling of K", DIAL_CLAIMS[algo][what], slopes, margin,
+                             "slope per seed, t interval over seeds {}" + raw))
         rhos = {}  # per seed over its runs of every K: the seeds are the units, not the runs
         for seed, seed_points in sorted(points.items()):
             pairs = [(shift, adaptation) for _, adaptation, shift in seed_points if np.isfinite(shift)]
             if len(pairs) >= 3:
                 rhos[seed] = float(stats.spearmanr(*zip(*pairs)).statistic)
-        if len(rhos) >= 2:
-            mean, low, high = t_interval(list(rhos.values()))
-            rows.append(dict(env=env, algo=algo, what="shift against adaptation (Spearman per seed)", claim="-",
-                             values=list(rhos.values()), estimate=mean, low=low, high=high, margin=0.0,
-                             label=label(low, high, ">", -1, 0.0),
-                             test=f"t interval over seeds {','.join(map(str, rhos))}"))
+        measured.append(("shift against adaptation (Spearman per seed)", "-", rhos, 0.0, "t interval over seeds {}"))
+        for what, claim, values, margin, test in measured:
+            if len(values) >= 2:
+                mean, low, high = t_interval(list(values.values()))
+                verdict = label(low, high, "=" if claim == "=" else ">", 1 if claim == ">" else -1, margin)
+                rows.append(dict(env=env, algo=algo, what=what, claim=claim, values=list(values.values()),
+                                 estimate=mean, low=low, high=high, margin=margin, label=verdict,
+                                 test=test.format(",".join(map(str, values)))))
     return rows
 
 
@@ -1157,13 +1063,12 @@ def dial_table(groups):
 
 
 def write_dial_verdicts(groups, path):
-    """dial.md: the memory dial's verdicts; no file without last-K runs."""
     write_copied_table(dial_table(groups), path)
 
 
 # ============================================================================= 5. the tables RESULTS.md shows
-# RESULTS.md holds a copy of each table between <!-- table NAME: begin --> and <!-- table NAME: end -->, as tables.md
-# has them: `--seeds 0-9` gives the study's tables, `--seeds 100-199` the tuning runs'.
+# RESULTS.md holds a copy of each table of tables.md between its markers: `--seeds 0-9` gives the study's tables,
+# `--seeds 100-199` the tuning runs'.
 TABLE_METRICS = {"point": "success", "cheetah": "returns", "ant": "final_distance"}
 DIGITS = {"returns": 1}  # 3 for the others
 ALGO_NAMES = {"pearl": "PEARL", "varibad": "VariBAD"}
@@ -1177,6 +1082,11 @@ def cpu_seconds(value):
     return f"{value:,.0f}" if np.isfinite(value) else "–"  # NaN: a progress.csv from before the CPU time
 
 
+def distance_and_success(arrays, index=..., digits=3):
+    """ "0.450 (0.500)": the mean final distance (success) of a final test or of the evaluation rows, at `index`."""
+    return f"{arrays['final_distance'][index].mean():.3f} ({arrays['success'][index].mean():.{digits}f})"
+
+
 def run_name(key, shared=""):
     """"PEARL short `oracle=True`": the algorithm, the memory and the group's setting less the `shared` parts."""
     rest = " ".join(part for part in key[3].split() if part not in shared.split())
@@ -1186,6 +1096,11 @@ def run_name(key, shared=""):
 def in_ant_study(key):
     """The ant study's groups: today's defaults, with the oracle and the mean-action retests."""
     return key[0] == "ant" and set(key[3].split()) <= {"oracle=True", "sample_test_actions=False"}
+
+
+def retests_by_model(runs):
+    """{the folder of a training run: the retest of its saved model} among `runs`."""
+    return {Path(run["config"]["eval_only"]).parent.name: run for run in runs if is_retest(run)}
 
 
 def write_summary(groups, path):
@@ -1232,9 +1147,8 @@ def write_summary(groups, path):
 
 
 def seed_table(cells, metric, shared=None):
-    """A line per group: the final test's metric per seed and episode, its mean ± std over seeds in episodes 1, 2
-    and 5 and over episodes 1-5, the success per episode where the metric is another, and the runs' cost (the CPU
-    time where every run logged it). `shared`: {algo: setting parts left out of every name}."""
+    """A line per group: the final test's metric per seed and episode, mean ± std over seeds, the success (where the
+    metric is another) and the cost; `shared`: {algo: setting parts left out of every name}."""
     digits, seeds = DIGITS.get(metric, 3), sorted({run["seed"] for runs in cells.values() for run in runs})
     costs = ["wall_time_s"]
     if all(np.isfinite(run["cpu_time_s"]) for runs in cells.values() for run in runs):
@@ -1257,19 +1171,12 @@ def seed_table(cells, metric, shared=None):
 
 
 def ant_study_tables(groups):
-    """The ant's runs at today's defaults (with the oracle and the mean-action retests): final distance per seed and
-    episode, then each training run's periodic evaluations nearest B/4, B/2 and B (B: its iterations) beside its
-    final test and its retest, episode 2. [] without such runs."""
+    """The ant study's runs (in_ant_study): final distance per seed and episode, then each training run's periodic
+    evaluations nearest B/4, B/2 and B (B: its iterations) beside its final test and its retest, episode 2."""
     study = {key: runs for key, runs in groups.items() if in_ant_study(key)}
     if not study:
         return []
-    retests = {Path(run["config"]["eval_only"]).parent.name: run
-               for runs in study.values() for run in runs if is_retest(run)}
-
-    def episode_2(run):
-        adaptation = run["adaptation"]
-        return f"{adaptation['final_distance'][..., 1].mean():.3f} ({adaptation['success'][..., 1].mean():.3f})"
-    rows = []
+    retests, rows = retests_by_model(run for runs in study.values() for run in runs), []
     for key, runs in study.items():
         for run in (run for run in runs if not is_retest(run)):
             curve, iterations = run["curve"], run["config"]["iterations"]
@@ -1280,15 +1187,15 @@ def ant_study_tables(groups):
                     continue
                 i = int(np.argmin(np.abs(curve["iteration"] - fraction * iterations)))
                 rows[-1].append(f"{curve['iteration'][i]:.0f}, {cpu_seconds(curve['cpu_time_s'][i])} s: "
-                                f"{curve['final_distance'][i, 1]:.3f} ({curve['success'][i, 1]:.2f})")
+                                + distance_and_success(curve, (i, 1), 2))
             retest = retests.get(run["folder"].name)
-            rows[-1] += [episode_2(run), episode_2(retest) if retest else "–"]
+            rows[-1] += [distance_and_success(run["adaptation"], (..., 1)),
+                         distance_and_success(retest["adaptation"], (..., 1)) if retest else "–"]
     header = ["run", "seed", "iterations", "CPU s", "≈ B/4", "≈ B/2", "≈ B", "final test", "mean-action retest"]
     return seed_table(study, "final_distance") + [""] + markdown_table(header, rows)
 
 
 def write_ant_study(groups, path):
-    """ant_study.md: the ant study's two tables; no file without its runs."""
     write_copied_table(ant_study_tables(groups), path)
 
 
@@ -1322,15 +1229,15 @@ def study_tables(groups):
             for run in (run for run in runs if (key[1], run["seed"]) in on_dial):
                 adaptation = run["adaptation"]  # runs from before the shift was measured lack it
                 measured = shift_measures(adaptation) if "shift_train_latents" in adaptation else {}
-                shift = [f"{measured[name]:.{digits}f}" if measured else "–" for name, digits in (("shift", 3), ("mmd", 4))]
+                shift = [f"{measured[name]:.{digits}f}" if measured else "–"
+                         for name, digits in (("shift", 3), ("mmd", 4))]
                 rows.append([key[1], k, str(run["seed"]), episode_values(adaptation[metric].mean(axis=(0, 1)), metric),
                              *shift, cpu_seconds(run["cpu_time_s"])])
         if rows:
             header = ["algo", "K", "seed", f"{METRIC_NAMES[metric]} ep 1-5", "shift (between-task spreads)", "MMD²",
                       "CPU s"]
             tables[f"dial-{env}"] = markdown_table(header, rows)
-    # The shift per group that measured it: its noise floor (two training-style draws), the shift less the floor,
-    # and the share of tasks whose test-time latent lies nearest their own training-style latent (chance 0.05).
+    # The shift per group that measured it: its noise floor, the shift less the floor, the nearest own task's share.
     rows = []
     for key, runs in sorted(study.items(), key=lambda item: (ENV_NAMES.index(item[0][0]), item[0][1],
                                                               dial_position(item[0][2]), item[0][3])):
@@ -1349,9 +1256,8 @@ def study_tables(groups):
 
 
 def tuning_tables(groups):
-    """{name: lines}: per env every tuning run (seed >= 100) with its departures from today's defaults; the ant's
-    also the periodic evaluations of its oracle runs (tune-ant-evals) and, at episode 2, of PEARL short at today's
-    defaults but for the budget (tune-ant-budget)."""
+    """{name: lines}: per env every tuning run (seed >= 100) with its departures from today's defaults; for the ant
+    the periodic evaluations of its oracle runs and (episode 2) of PEARL short at today's defaults but the budget."""
     tuning, tables = [run for runs in groups.values() for run in runs if run["seed"] >= TUNING_SEEDS], {}
     for env, metric in TABLE_METRICS.items():
         runs = sorted((run for run in tuning if run["env"] == env),
@@ -1367,22 +1273,18 @@ def tuning_tables(groups):
                 for run in runs])
     ant = sorted((run for run in tuning if run["env"] == "ant" and not is_retest(run)),
                  key=lambda run: run["folder"].name)
-    retests = {Path(run["config"]["eval_only"]).parent.name: run for run in tuning
-               if is_retest(run) and run["config"]["sample_test_actions"]}
+    retests = retests_by_model(run for run in tuning if run["config"]["sample_test_actions"])
 
-    def clock(curve):  # the CPU time where progress.csv logged it, else the wall time
-        logged = np.all(np.isfinite(curve["cpu_time_s"]))
-        return ("CPU", curve["cpu_time_s"]) if logged else ("wall", curve["wall_time_s"])
-
-    def final_test(run):
-        return f"{run['adaptation']['final_distance'].mean():.3f} ({run['adaptation']['success'].mean():.3f})"
+    def clock(curve):  # the CPU time where progress.csv logged it, else the wall time, in minutes
+        cpu = np.all(np.isfinite(curve["cpu_time_s"]))
+        return "CPU" if cpu else "wall", (curve["cpu_time_s"] if cpu else curve["wall_time_s"]) / 60
     rows = []
     for run in (run for run in ant if run["config"].get("oracle")):  # --oracle is pearl.py's
-        (name, seconds), curve, retest = clock(run["curve"]), run["curve"], retests.get(run["folder"].name)
-        evals = ", ".join(f"{seconds[i] / 60:.0f}: {curve['final_distance'][i].mean():.3f} "
-                          f"({curve['success'][i].mean():.2f})" for i in range(len(seconds)))
-        rows.append([f"`{departures(run)}`", f"{run['config']['iterations']:,}", name, evals, final_test(run),
-                     final_test(retest) if retest else "–"])
+        (name, minutes), curve, retest = clock(run["curve"]), run["curve"], retests.get(run["folder"].name)
+        evals = ", ".join(f"{m:.0f}: {distance_and_success(curve, i, 2)}" for i, m in enumerate(minutes))
+        rows.append([f"`{departures(run)}`", f"{run['config']['iterations']:,}", name, evals,
+                     distance_and_success(run["adaptation"]),
+                     distance_and_success(retest["adaptation"]) if retest else "–"])
     if rows:
         header = ["departures from today's defaults", "iterations", "clock", "periodic evaluations, CPU-minutes: "
                   "final distance (success), mean over episodes 1-5", "final test: final distance (success)",
@@ -1392,8 +1294,8 @@ def tuning_tables(groups):
               and re.fullmatch(r"--iterations \d+", departures(run))]
     if budget:
         tables["tune-ant-budget"] = [line for run in budget for line in textwrap.wrap(", ".join(
-            f"{clock(run['curve'])[1][i] / 60:.0f}: {run['curve']['final_distance'][i, 1]:.3f} "
-            f"({run['curve']['success'][i, 1]:.2f})" for i in range(len(run["curve"]["steps"]))) + ".", 110)]
+            f"{m:.0f}: {distance_and_success(run['curve'], (i, 1), 2)}" for i, m in enumerate(clock(run["curve"])[1]))
+            + ".", 110)]
     return tables
 
 
@@ -1457,8 +1359,8 @@ def plan(argv):
                         "--results); a run finished there counts as done too")
     parser.add_argument("--threads", type=threads_per_run, default=1, help="torch threads per run, 1-256 (default 1: "
                         "runs in parallel)")
-    extra = argv[argv.index("--") + 1:] if "--" in argv else []
-    args = parser.parse_args(argv[:argv.index("--")] if "--" in argv else argv)
+    split = argv.index("--") if "--" in argv else len(argv)
+    args, extra = parser.parse_args(argv[:split]), argv[split + 1:]
     own = [flag for flag in extra if flag.split("=")[0] in PLAN_OWN_FLAGS]
     if own:
         parser.error(f"{', '.join(own)} after -- : give plan's own --env --algo --memory --seeds --out --threads "
@@ -1498,8 +1400,7 @@ def plan(argv):
     for seed in args.seeds:  # seed-major: a study cut short still has every cell's first seeds
         for env, algo, memory in cells:
             if (env, algo, memory, seed) in resumable:
-                print(shlex.join(["python", f"{algo}.py", "--resume", str(resumable[(env, algo, memory, seed)]),
-                                  "--threads", str(args.threads)]))
+                print(shlex.join(["python", f"{algo}.py", "--resume", str(resumable[(env, algo, memory, seed)])]))
             elif (env, algo, memory, seed) not in done:
                 print(shlex.join(["python", f"{algo}.py", "--env", env, "--memory", memory, "--seed", str(seed),
                                   "--threads", str(args.threads), "--out", str(args.out), *extra]))
@@ -1517,7 +1418,7 @@ def checked_out_dir(parser, out, create=True):
             parser.error(f"--out {out} exists and is not a directory")
         existing = next(folder for folder in (out, *out.parents) if folder.exists())
         if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-            raise PermissionError(errno.EACCES, "Permission denied")
+            parser.error(f"--out {out} is not writable (Permission denied)")
         if create:
             out.mkdir(parents=True, exist_ok=True)
             tempfile.TemporaryFile(dir=out).close()
@@ -1538,8 +1439,7 @@ def main(argv=None):
                         "group), which no document shows")
     args = parser.parse_args(argv)
     if not args.runs_dir.is_dir():
-        problem = "is not a directory" if args.runs_dir.exists() else "does not exist"
-        parser.error(f"RUNS_DIR {args.runs_dir} {problem}")
+        parser.error(f"RUNS_DIR {args.runs_dir} {'is not a directory' if args.runs_dir.exists() else 'does not exist'}")
     if not any(args.runs_dir.rglob("config.json")):
         parser.error(f"no run folders (directories with config.json) under {args.runs_dir}")
     args.out = args.out or args.runs_dir / "figures"  # never over figures it did not write
@@ -1566,9 +1466,11 @@ def main(argv=None):
     for pattern in ("behaviour_*.png", "tsne_*.png", "paths_*.png", "arm_*.png", "dial_*.png"):
         for stale in args.out.glob(pattern):
             stale.unlink()  # this run's groups decide which of these exist; the other outputs are overwritten
-    cells = paper_cells(groups) or groups
-    plot_training_curves(cells, args.out / "training_curves.png")
-    plot_adaptation(cells, args.out / "adaptation.png")
+    # The main figures: the paper's cells, long and short memory at the defaults, and the oracle ceiling.
+    cells = {key: runs for key, runs in groups.items()
+             if (key[2] in PAPER_MEMORIES and not key[3]) or key[3] == "oracle=True"} or groups
+    plot_by_env(cells, args.out / "training_curves.png", training=True)
+    plot_by_env(cells, args.out / "adaptation.png", training=False)
     for env, algo, name, members, base in arms(groups):
         plot_arm(groups, env, algo, name, members, base, args.out)
     plot_memory_dial(groups, args.out)
@@ -1576,12 +1478,10 @@ def main(argv=None):
     plot_goal_paths(cells, args.out)
     if args.all_figures:
         plot_behaviour(groups, args.out)
-    write_summary(groups, args.out / "summary.md")
-    write_verdicts(groups, args.out / "verdicts.md")
-    write_scorecard(groups, args.out / "scorecard.md")
-    write_dial_verdicts(groups, args.out / "dial.md")
-    write_ant_study(groups, args.out / "ant_study.md")
-    write_results_tables(groups, args.out / "tables.md")
+    for write, name in ((write_summary, "summary.md"), (write_verdicts, "verdicts.md"),
+                        (write_scorecard, "scorecard.md"), (write_dial_verdicts, "dial.md"),
+                        (write_ant_study, "ant_study.md"), (write_results_tables, "tables.md")):
+        write(groups, args.out / name)
     return 0
 
 

@@ -206,6 +206,8 @@ class TaskStorage:
         for name in self.METADATA:
             setattr(self, name, np.resize(state[prefix + name], max(16, self.num_traj)))
         data = {key[len(prefix + "data/"):]: value for key, value in state.items() if key.startswith(prefix + "data/")}
+        if not all(np.isfinite(value).all() for value in data.values()):
+            raise ValueError("the stored transitions hold a non-finite number")
         self.arrays = None
         if data:  # the same allocated length as before, so every transition keeps its ring slot
             self.arrays = {key: np.zeros((allocated,) + value.shape[1:], value.dtype) for key, value in data.items()}

@@ -5,25 +5,16 @@
 The memory strategy acts only inside `MultiTaskBuffer` (buffers.py): with `--memory short` the encoder's
 context comes from a task's latest collection round, with `--memory long` from its whole history; the
 RL batch holds all of a task's data in both, and only its latest round in `short-all`.
-Read top to bottom: hyperparameters, networks, losses, data collection, evaluation, the training loop
-(`main`) and the checks of the settings; the plumbing below them is the same in varibad.py.
+Read top to bottom: settings, networks, losses, collection, evaluation, `main`; the plumbing below is varibad.py's.
 """
 
 import argparse
 import collections
-import contextlib
-import csv
-import errno
-import importlib.metadata  # the MuJoCo version, without importing MuJoCo here
-import io
-import json
 import math
-import os
-import shlex
-import signal
 import sys
 import time
 from pathlib import Path
+import contextlib, errno, fcntl, importlib.metadata, io, json, os, shlex, signal  # noqa: E401  (the plumbing's)
 
 import gymnasium
 import numpy as np
@@ -35,24 +26,19 @@ from buffers import MEMORY_MODES, MultiTaskBuffer, memory_rounds
 from envs import ENV_NAMES, SHIFT_TASKS, derive_seed, make_env, make_shift_envs, make_test_envs
 
 ALGO = "pearl"
-# Per-env defaults, a CPU-sized budget (RESULTS.md says how each was chosen; the README gives the paper's).
-# reward_scale multiplies rewards in the Bellman target (oyster): with alpha it sets the entropy weight
-# (effective alpha = alpha / reward_scale), and it sets the critic loss against the KL term.
-ENV_DEFAULTS = {
+# Per-env defaults, a CPU-sized budget (RESULTS.md: how each was chosen). reward_scale multiplies rewards in
+# the Bellman target (oyster): it sets the entropy weight (alpha / reward_scale) and the critic loss against KL.
+ENV_DEFAULTS = {  # over the flags' own defaults
     "point": dict(iterations=150, gamma=0.9, reward_scale=100.0, kl_lambda=1.0, rl_updates_per_iter=300,
-                  eval_every=10, checkpoint_every=100, sample_test_actions=False),
-    "point-dense": dict(iterations=300, gamma=0.99, reward_scale=10.0, kl_lambda=0.1, rl_updates_per_iter=300,
-                        eval_every=10, checkpoint_every=100, sample_test_actions=False),
-    "cheetah": dict(iterations=200, gamma=0.99, reward_scale=5.0, kl_lambda=0.1, rl_updates_per_iter=500,
-                    eval_every=10, checkpoint_every=60, sample_test_actions=False),
-    "ant": dict(iterations=1300, gamma=0.99, reward_scale=5.0, kl_lambda=0.1, rl_updates_per_iter=500,
-                eval_every=25, checkpoint_every=60, sample_test_actions=True),  # the mean action stands still
+                  checkpoint_every=100),
+    "point-dense": dict(iterations=300, reward_scale=10.0, rl_updates_per_iter=300, checkpoint_every=100),
+    "cheetah": dict(iterations=200),
+    "ant": dict(iterations=1300, eval_every=25, sample_test_actions=True),  # the mean action stands still
 }
 
 
 def parse_args(argv=None):
-    """The parser, the run's settings (--help shows the chosen --env's defaults) and, for --resume and
-    --eval-only, the checkpoint whose recorded command line they re-parse."""
+    """The parser and the run's settings (--env X --help shows X's); for --resume and --eval-only, the checkpoint."""
     p = argparse.ArgumentParser(prog=f"{ALGO}.py", description=__doc__, formatter_class=HelpFormatter,
                                 allow_abbrev=False)  # flags spelled out, so that analyze.py plan can match them
     p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
@@ -62,14 +48,12 @@ def parse_args(argv=None):
     p.add_argument("--iterations", type=int_in(1, 10**7), help="training iterations")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped run from its checkpoint.pt")
-    p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test of a model.pt or "
-                   "checkpoint.pt, beside it or, with --out, as a new run folder")
-    p.add_argument("--eval-every", type=int_in(1, 10**7), help="iterations between periodic evaluations")
+    p.add_argument("--eval-only", metavar="PATH", help="the final test of a model.pt or checkpoint.pt, as a new run")
+    p.add_argument("--eval-every", type=int_in(1, 10**7), default=10, help="iterations between periodic evaluations")
     p.add_argument("--eval-runs", type=int_in(1, 200), default=1, help="runs per test task in a periodic evaluation")
     p.add_argument("--eval-episodes", type=int_in(1, 100), default=5, help="episodes per test run")
-    p.add_argument("--final-runs", type=int_in(1, 200), default=10, help="runs per test task in the final test "
-                   "(paper: 40)")
-    p.add_argument("--sample-test-actions", action=argparse.BooleanOptionalAction,
+    p.add_argument("--final-runs", type=int_in(1, 200), default=10, help="runs per test task, final test (paper: 40)")
+    p.add_argument("--sample-test-actions", action=argparse.BooleanOptionalAction, default=False,
                    help="the tests act on actions sampled from the policy, not on its mean (oyster's test)")
     # Model
     p.add_argument("--encoder", choices=("mlp", "gru"), default="mlp",
@@ -80,15 +64,14 @@ def parse_args(argv=None):
     p.add_argument("--encoder-hidden", type=int_in(1, 4096), default=128, help="width of the context encoder")
     # SAC and the KL term
     p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor and alpha")
-    p.add_argument("--critic-lr", type=positive_float,
-                   help="Adam learning rate of the critics and the encoder they train (default: --lr)")
-    p.add_argument("--gamma", type=positive_float, help="discount")
+    p.add_argument("--critic-lr", type=positive_float, help="Adam rate of the critics and encoder (default: --lr)")
+    p.add_argument("--gamma", type=positive_float, default=0.99, help="discount")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
-    p.add_argument("--reward-scale", type=positive_float, help="reward multiplier in the critic")
+    p.add_argument("--reward-scale", type=positive_float, default=5.0, help="reward multiplier in the critic")
     p.add_argument("--alpha", type=positive_float, default=1.0, help="entropy temperature")
     p.add_argument("--autotune", action=argparse.BooleanOptionalAction, default=False,
                    help="learn alpha towards entropy -act_dim")
-    p.add_argument("--kl-lambda", type=float, help="weight of KL(q(z|c) || N(0, I)) in the loss")
+    p.add_argument("--kl-lambda", type=float, default=0.1, help="weight of KL(q(z|c) || N(0, I)) in the loss")
     p.add_argument("--dense-critic", action=argparse.BooleanOptionalAction, default=False,
                    help="critic learns from the dense reward (oyster)")
     p.add_argument("--oracle", action=argparse.BooleanOptionalAction, default=False, help="the ceiling: policy and "
@@ -96,21 +79,19 @@ def parse_args(argv=None):
     # Data collection and updates, per iteration
     p.add_argument("--initial-episodes", type=int_in(1, 1000), default=2, help="prior episodes per train task, iter 0")
     p.add_argument("--tasks-per-iter", type=int_in(1, 1000), default=5, help="train tasks given new data per iteration")
-    # Oyster's split (e.g. 400 prior / 0 posterior / 600 RL-only steps): the context holds z ~ prior
-    # episodes, the same kind of data the first posterior at meta-test is inferred from.
+    # oyster's split (400 prior / 600 RL-only steps): the context holds the kind of data meta-test starts from
     p.add_argument("--prior-episodes", type=int_in(0, 1000), default=2, help="episodes with z ~ prior per task")
     p.add_argument("--posterior-episodes", type=int_in(0, 1000), default=0, help="episodes with z ~ posterior per task")
     p.add_argument("--rl-episodes", type=int_in(0, 1000), default=2, help="posterior episodes kept out of the context")
-    p.add_argument("--rl-updates-per-iter", type=int_in(1, 10**6), help="gradient steps per iteration")
+    p.add_argument("--rl-updates-per-iter", type=int_in(1, 10**6), default=500, help="gradient steps per iteration")
     p.add_argument("--meta-batch", type=int_in(1, 1000), default=8, help="tasks per gradient step")
     p.add_argument("--batch-size", type=int_in(1, 8192), default=128, help="RL transitions per task")
     p.add_argument("--context-size", type=int_in(1, 8192), default=64, help="context transitions per task")
     p.add_argument("--buffer-capacity", type=int_in(1, 10**7), default=100_000, help="transitions per task (FIFO)")
     # The machine
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device")
-    p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (two are several times "
-                   "slower beside another busy process: tests/benchmark.py busy)")
-    p.add_argument("--checkpoint-every", type=int_in(1, 10**7), help="iterations between checkpoints (and the last)")
+    p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (tests/benchmark.py busy)")
+    p.add_argument("--checkpoint-every", type=int_in(1, 10**7), default=60, help="iterations between checkpoints")
     return resolve(p, argv)
 
 
@@ -125,8 +106,7 @@ def mlp(in_dim, widths, out_dim):
 
 
 def product_of_gaussians(mus, variances):
-    """Combine per-transition factors N(mu_i, var_i) over dim -2: PEARL's posterior (its "Probabilistic
-    Latent Context" section)."""
+    """PEARL's posterior (its "Probabilistic Latent Context"): the product of the factors N(mu_i, var_i), dim -2."""
     variances = variances.clamp(min=1e-7)
     var = 1.0 / torch.sum(1.0 / variances, dim=-2)
     return var * torch.sum(mus / variances, dim=-2), var
@@ -141,8 +121,7 @@ class ContextEncoder(nn.Module):
         if kind == "mlp":  # permutation-invariant: one Gaussian factor per transition
             self.net = mlp(ctx_dim, (width,) * 3, 2 * latent_dim)
         else:  # the paper's "RNN encoder": a GRU over the context in collection order
-            self.gru = nn.GRU(ctx_dim, width, batch_first=True)
-            self.head = nn.Linear(width, 2 * latent_dim)
+            self.gru, self.head = nn.GRU(ctx_dim, width, batch_first=True), nn.Linear(width, 2 * latent_dim)
 
     def forward(self, context):
         if self.kind == "mlp":
@@ -219,19 +198,15 @@ def stack_contexts(contexts, device):
 
 # ----------------------------------------------------------------------------- losses
 def make_optimizers(agent, args):
-    """Adam for each loss. The encoder learns through the critic's loss (as in PEARL), so one optimizer
-    trains both."""
-    return {
-        "critic_and_encoder": torch.optim.Adam(list(agent.critic.parameters()) + list(agent.encoder.parameters()),
-                                               lr=args.critic_lr),
-        "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
-        "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
-    }
+    """Adam for each loss; the encoder learns through the critic's loss (as in PEARL), so one optimizer trains both."""
+    critic_and_encoder = list(agent.critic.parameters()) + list(agent.encoder.parameters())
+    return {"critic_and_encoder": torch.optim.Adam(critic_and_encoder, lr=args.critic_lr),
+            "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
+            "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr)}
 
 
 def sac_update(agent, optimizers, buffer, args, rng, target_entropy, train_tasks=None):
-    """One gradient step on a meta-batch of train tasks; returns the losses as floats. `train_tasks`, the
-    task parameters, is only read with --oracle."""
+    """One gradient step on a meta-batch of train tasks (`train_tasks`: read only by --oracle); the losses."""
     tasks = rng.choice(len(buffer.tasks), size=args.meta_batch, replace=False)
     if not args.oracle:
         context = stack_contexts([buffer.sample_context(t, args.context_size, rng) for t in tasks], args.device)
@@ -284,8 +259,7 @@ def sac_update(agent, optimizers, buffer, args, rng, target_entropy, train_tasks
 # ----------------------------------------------------------------------------- data collection
 @torch.no_grad()
 def rollout(agent, envs, z, deterministic, device, generator=None):
-    """One episode in every env in lockstep, z fixed per env; arrays [n_envs, H, ...]. Sampled actions draw
-    from `generator` (None: the training RNG)."""
+    """One episode in every env in lockstep, z fixed per env; arrays [n_envs, H, ...]. generator None: training's."""
     obs = np.stack([env.reset()[0] for env in envs])
     steps = {}
     for _ in range(envs[0].max_episode_steps):
@@ -305,18 +279,9 @@ def rollout(agent, envs, z, deterministic, device, generator=None):
     return {key: np.asarray(value, np.float32).swapaxes(0, 1) for key, value in steps.items()}
 
 
-def transitions(episode, i):
-    """The buffer's trajectory dict for env i of an episode batch."""
-    return {k: episode[k][i] for k in ("obs", "action", "reward", "dense_reward", "next_obs", "done")}
-
-
 def sample_z(mu, var, generator=None):
     """z = mu + sigma * eps; evaluation passes its own generator so it never draws from the training RNG."""
     return mu + var.sqrt() * torch.randn(mu.shape, generator=generator, device=mu.device)
-
-
-def prior(n, latent_dim, device):
-    return torch.zeros(n, latent_dim, device=device), torch.ones(n, latent_dim, device=device)
 
 
 def oracle_z(task_parameters, args):
@@ -332,14 +297,13 @@ RL_ONLY = Phase("posterior", False)  # oyster's RL-only episodes: the encoder ne
 
 
 def collection_z(agent, envs, tasks, buffer, z_from, args, rng):
-    """z for one collection episode per task: from the prior, from the posterior of the task's inference
-    window, or (--oracle) the task's true parameters."""
+    """z for one collection episode per task: prior, posterior of the task's window, or (--oracle) the task."""
     if args.oracle:
         return oracle_z([env.task for env in envs], args)
-    mu, var = prior(len(tasks), args.latent_dim, args.device)
-    # Posterior episodes infer z from the task's window. Where the window is still empty (short memory
-    # right after start_collection, with no prior episodes) the episode uses z ~ prior instead; oyster
-    # starts the first episode of every collection phase from the prior (RESULTS.md, "Where we differ").
+    mu = torch.zeros(len(tasks), args.latent_dim, device=args.device)  # the prior N(0, I)
+    var = torch.ones_like(mu)
+    # Where the window is still empty (short memory, no prior episodes) the episode uses z ~ prior, as
+    # oyster's first episode of every collection phase does (RESULTS.md, "Where we differ").
     if z_from == "posterior":
         ready = [i for i, task in enumerate(tasks) if buffer.num_inference_transitions(task) > 0]
         if ready:
@@ -359,7 +323,8 @@ def collect(agent, envs, tasks, buffer, phases, args, rng):
         z = collection_z(agent, envs, tasks, buffer, phase.z_from, args, rng)
         episode = rollout(agent, envs, z, deterministic=False, device=args.device)
         for i, task in enumerate(tasks):
-            buffer.add_trajectory(task, transitions(episode, i), for_inference=phase.for_inference)
+            trajectory = {k: episode[k][i] for k in ("obs", "action", "reward", "dense_reward", "next_obs", "done")}
+            buffer.add_trajectory(task, trajectory, for_inference=phase.for_inference)
     return len(tasks) * len(phases) * envs[0].max_episode_steps
 
 
@@ -367,12 +332,11 @@ def collect(agent, envs, tasks, buffer, phases, args, rng):
 @torch.no_grad()
 def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, oracle_latents=None,
                     sample_actions=False):
-    """Meta-test: episode 1 with z ~ prior, then z ~ posterior of all transitions so far (with --oracle,
-    `oracle_latents`: the true task parameters in every episode, stored as the latents). Actions are the
-    policy's mean (oyster's test), or with `sample_actions` (--sample-test-actions) drawn from it.
-
-    `test_envs` holds tasks x runs envs (task-major, envs.make_test_envs); all runs are batched."""
-    mu, var = prior(len(test_envs), agent.encoder.latent_dim, device)
+    """Meta-test on tasks x runs envs (task-major, envs.make_test_envs): episode 1 with z ~ prior, then z ~ the
+    posterior of all transitions so far (--oracle: the true task parameters). Actions: the policy's mean
+    (oyster's test) or, with `sample_actions`, drawn from it."""
+    mu = torch.zeros(len(test_envs), agent.encoder.latent_dim, device=device)  # the prior N(0, I)
+    var = torch.ones_like(mu)
     context, episodes = [], []
     for _ in range(num_episodes):
         z = sample_z(mu, var, generator) if oracle_latents is None else oracle_latents
@@ -396,13 +360,9 @@ def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, ora
 
 @torch.no_grad()
 def representation_shift(agent, buffer, args, purpose):
-    """The paper's proposed mechanism, measured: do the task latents the encoder was trained on differ from
-    those it infers at test time? For each train task in SHIFT_TASKS, q(z | c) from training-style context
-    (--context-size transitions drawn from the task's memory window, as the losses draw them) against
-    q(z | c) from test-time context: --context-size transitions drawn from the first adaptation episodes
-    (as many as one collection round gives the context, at most --eval-episodes), so both posteriors rest
-    on as many transitions. A second, independent training-style draw is the shift's noise floor. Own
-    seeds: it never draws from the training RNG."""
+    """The paper's proposed mechanism: for each train task in SHIFT_TASKS, q(z | c) from training-style context
+    (drawn from the memory window, as the losses draw it; a second draw is the noise floor) against q(z | c)
+    from as many transitions of the task's first adaptation episodes. Own seeds, never the training RNG."""
     shift_envs = make_shift_envs(args.env, args.seed, purpose)
     rng = np.random.default_rng(derive_seed(args.seed, purpose, stream="shift-agent"))
     floor_rng = np.random.default_rng(derive_seed(args.seed, purpose, stream="shift-floor"))
@@ -424,8 +384,7 @@ def representation_shift(agent, buffer, args, purpose):
 
 
 def evaluate(agent, args, purpose, runs, buffer=None):
-    """The adaptation test on fresh test envs with its own seeds and z-noise (never the training RNG), and
-    with the buffer (not --oracle, which has no encoder) the representation shift."""
+    """The adaptation test on fresh test envs, own seeds (never the training RNG); with the buffer, the shift."""
     test_envs = make_test_envs(args.env, args.seed, purpose, runs)
     generator = test_generator(args, purpose, "agent")
     oracle_latents = oracle_z([env.task for env in test_envs], args) if args.oracle else None
@@ -458,13 +417,12 @@ def main(argv=None):
     initial_phases = [PRIOR_CONTEXT] * args.initial_episodes
     phases = [PRIOR_CONTEXT] * args.prior_episodes + [POSTERIOR_CONTEXT] * args.posterior_episodes
     phases += [RL_ONLY] * args.rl_episodes
-    print("config:", " ".join(f"{key}={value}" for key, value in vars(args).items() if key != "command_line"))
+    say("config: " + " ".join(f"{key}={value}" for key, value in vars(args).items() if key != "command_line"))
 
     state = dict(agent=agent, optimizers=optimizers, buffer=buffer, rng=rng, envs=envs)  # what a checkpoint holds
     with Run(parser, args, checkpoint, state, env_steps=0, updates=0) as run:
         for iteration in range(run.done, args.iterations):
-            # 1. Collect. oyster: first prior episodes of every train task (context for all), len(envs) at a
-            # time; then new data for a few tasks per iteration (short memory forgets their old context here)
+            # 1. Collect (oyster): at first prior episodes of every train task, then new data for a few tasks
             if iteration == 0:
                 for first in range(0, len(train_tasks), len(envs)):
                     tasks = list(range(first, min(first + len(envs), len(train_tasks))))
@@ -491,8 +449,7 @@ def main(argv=None):
 # ----------------------------------------------------------------------------- settings checks
 def check_args(p, args):
     """Reject settings that would fail later, before any run folder exists."""
-    if args.critic_lr is None:  # recorded as the value used, so runs from before the flag match
-        args.critic_lr = args.lr
+    args.critic_lr = args.critic_lr or args.lr  # recorded as the value used, so runs from before the flag match
     env = make_env(args.env)
     num_train_tasks, horizon = len(env.train_tasks), env.max_episode_steps
     if args.prior_episodes + args.posterior_episodes == 0:
@@ -514,10 +471,11 @@ def check_args(p, args):
 # ============================================================================= plumbing
 # Everything below is the same in pearl.py and varibad.py (tests/test_checkpoints.py checks it) and is not
 # part of the algorithm: argument types, the recorded command line, run folders, files written whole,
-# checkpoints and resume, Ctrl-C / SIGTERM, the progress log, the final test and --eval-only.
+# checkpoints and resume, signals, the progress log, the final test and --eval-only.
 OWN_FLAGS = {"--resume": ("--threads", "--device"),  # what each mode takes besides the recorded command line
              "--eval-only": ("--final-runs", "--threads", "--device", "--out", "--sample-test-actions",
                              "--no-sample-test-actions")}
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C; kill or a job's time limit; a closed terminal
 
 
 def int_in(low, high):
@@ -530,8 +488,9 @@ def int_in(low, high):
 
 
 def positive_float(text):
-    if not 0 < float(text) < math.inf:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    """An argparse type: a number in (0, 1e6]; a larger one overflows float32 in Adam's first step."""
+    if not 0 < float(text) <= 1e6:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1e6], got {text}")
     return float(text)
 
 
@@ -550,138 +509,129 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 
 def resolve(p, argv):
-    """A new run parses argv over the chosen --env's defaults. --resume RUN_DIR and --eval-only PATH re-parse
-    the command line the run recorded, with the few flags they take after it (argparse keeps the last one)."""
+    """argv over the --env's defaults; --resume and --eval-only re-parse the recorded command line plus their
+    own few flags (argparse keeps the last). The run's command line: every flag with its resolved value."""
     argv = sys.argv[1:] if argv is None else list(argv)
     early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     for flag in ("--env", "--resume", "--eval-only"):
         early.add_argument(flag)
     first, checkpoint = early.parse_known_args(argv)[0], None
-    if first.resume and first.eval_only:
-        p.error("--resume and --eval-only exclude each other")
     mode = "--resume" if first.resume else "--eval-only" if first.eval_only else None
     if mode:
-        given = [arg.split("=")[0] for arg in argv if arg.startswith("--")]
-        refused = [flag for flag in given if flag not in (mode, *OWN_FLAGS[mode])]
+        refused = [arg.split("=")[0] for arg in argv if arg.startswith("--") and arg.split("=")[0] not in
+                   (mode, *OWN_FLAGS[mode])]
         if refused:
             p.error(f"{mode} uses the recorded settings; {', '.join(refused)} would be ignored "
                     f"(it takes only {', '.join(OWN_FLAGS[mode])})")
         path = Path(first.resume) / "checkpoint.pt" if first.resume else Path(first.eval_only)
-        try:
-            found = "is a file" if path.is_file() else "is not a file" if path.exists() else "does not exist"
-        except OSError as error:  # e.g. a name longer than the OS allows
-            found = f"is not usable ({error.strerror})"
-        if found != "is a file":
-            p.error(f"{mode}: {path} {found}" + (" (a run stopped before its first checkpoint starts again)"
-                                                 if first.resume else ""))
         try:  # weights_only: tensors and plain data only, so opening a file cannot run code
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
-            p.error(f"{mode}: {path} is not a readable checkpoint (torch.load failed: {type(error).__name__})")
+        except Exception as error:  # noqa: BLE001  (missing, a folder, truncated, not a torch file, ...)
+            reason = error.strerror if isinstance(error, OSError) else \
+                f"not a readable checkpoint (torch.load failed: {type(error).__name__})"
+            p.error(f"{mode}: {path}: {reason}"
+                    + (" (a run stopped before its first checkpoint starts again)" if first.resume else ""))
         if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == ALGO and "model" in checkpoint
-                and isinstance(checkpoint.get("command_line"), list)):
+                and isinstance(checkpoint.get("command_line"), list)
+                and isinstance(checkpoint.get("config", {}), dict)):
             p.error(f"{mode}: {path} is not a {ALGO}.py checkpoint of this version (older ones: use their code)")
-        argv = checkpoint["command_line"] + argv
+        if mode == "--resume" and (path.parent / "model.pt").exists():
+            p.error(f"--resume: {path.parent} is finished (its final test and model.pt are written)")
+        typed_out = "--out" in [arg.split("=")[0] for arg in argv]
+        argv = [str(arg) for arg in checkpoint["command_line"]] + argv
         first = early.parse_known_args(argv)[0]
     p.set_defaults(**ENV_DEFAULTS.get(first.env or p.get_default("env"), {}))
     args = p.parse_args(argv)
     check_args(p, args)
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda requested but CUDA is not available")
-    if mode == "--eval-only" and "--out" not in given:
-        args.out = None  # the retest goes beside PATH
-    if mode == "--resume" and (path.parent / "model.pt").exists():
-        p.error(f"--resume: {path.parent} is finished (its final test and model.pt are written)")
-    args.command_line = recorded_command_line(p, args)
+    if mode == "--eval-only" and not typed_out:
+        args.out = str(Path(args.eval_only).resolve().parent.parent)  # beside the tested run's folder
+    if mode == "--resume":  # other threads or another device sum in another order: not the run left alone
+        trained_on = [checkpoint["config"].get(key) for key in ("threads", "device")]
+        if trained_on != [args.threads, args.device]:
+            p.error(f"--resume: the run trained on --threads {trained_on[0]} --device {trained_on[1]}; "
+                    "other values would not give the numbers of the run left alone")
+    args.command_line = []  # a run is its command line
+    for action in p._actions[1:]:  # after --help
+        value = getattr(args, action.dest)
+        if value is not None and action.dest not in ("resume", "eval_only"):
+            on_off = isinstance(action, argparse.BooleanOptionalAction)
+            args.command_line += [action.option_strings[0 if value else 1]] if on_off else \
+                [action.option_strings[0], str(value)]
     return p, args, checkpoint
 
 
-def recorded_command_line(p, args):
-    """Every flag with its resolved value (a run is its command line), less --resume and --eval-only."""
-    line = []
-    for action in p._actions:
-        value = getattr(args, action.dest, None)
-        if action.option_strings and value is not None and action.dest not in ("resume", "eval_only"):
-            if isinstance(action, argparse.BooleanOptionalAction):
-                line.append(action.option_strings[0 if value else 1])
-            else:
-                line += [action.option_strings[0], str(value)]
-    return line
-
-
 def make_run_dir(p, args):
-    """A new folder <out>/<env>__<algo>__<memory>__s<seed>__<unix time>, never an existing one."""
+    """<out>/<env>__<algo>__<memory>__s<seed>__<unix time>, new, with config.json: the settings and versions."""
     out, stamp = Path(args.out), int(time.time())
     try:
-        if out.is_symlink() and not out.exists():
-            p.error(f"--out {out} is a dangling symlink")
-        if out.exists() and not out.is_dir():
-            p.error(f"--out {out} exists and is not a directory")
         out.mkdir(parents=True, exist_ok=True)
-        while (out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}").exists():
+        while (run_dir := out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}").exists():
             stamp += 1
-        run_dir = out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}"
         run_dir.mkdir()
     except OSError as error:
-        p.error(f"--out {out} is not writable ({error.strerror or error})")
-    write_atomically(run_dir / "config.json", run_config(args))
+        p.error(f"--out {out}: cannot make a run folder there ({error.strerror or error})")
+    versions = {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
+                "mujoco": importlib.metadata.version("mujoco"), "python": sys.version.split()[0]}
+    write_atomically(run_dir / "config.json", json.dumps(dict(vars(args), algo=ALGO, versions=versions),
+                                                         indent=2).encode())
     return run_dir
 
 
-def run_config(args):
-    """config.json: every setting, the library versions and the resolved command line."""
-    versions = {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
-                "mujoco": importlib.metadata.version("mujoco"), "python": sys.version.split()[0]}
-    return json.dumps(dict(vars(args), algo=ALGO, versions=versions), indent=2).encode()
-
-
 class Stop(Exception):
-    """A signal or a failed write: the run ends with one line and exit code 128 + the signal, or 1."""
+    """Stop(message, exit code): a signal (128 + its number) or a failed write (1) ends the run in one line."""
 
-    def __init__(self, message, exit_code):
-        super().__init__(message)
-        self.exit_code = exit_code
+
+def say(text, stream=None):
+    """print, flushed. A closed pipe (`| head`) or terminal must not stop a run: its lines go to /dev/null then."""
+    stream = stream or sys.stdout
+    try:
+        print(text, file=stream, flush=True)
+    except OSError:  # EPIPE, or EIO after a hang-up
+        os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
 
 
 def write_atomically(path, data):
     """A temporary file beside `path`, renamed over it: a kill or a full disk leaves the old file or the new."""
-    temp = path.with_name(f".{path.name}.tmp")
+    temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(temp, "wb") as file:
-            file.write(data)
+            file.write(data) if isinstance(data, bytes) else torch.save(data, file)  # bytes or a torch object
             file.flush()
-            os.fsync(file.fileno())
+            os.fsync(file.fileno())  # on disk before the rename, so a power loss leaves the old file or the new
         os.replace(temp, path)
-    except BaseException as error:
+    except OSError as error:
+        reason = "no space left on the device" if error.errno in (errno.ENOSPC, errno.EDQUOT) else error.strerror
+        raise Stop(f"error: {reason} writing {path}", 1) from None
+    finally:  # after a signal or a failed write no half-written file stays
         with contextlib.suppress(OSError):
             temp.unlink()
-        if isinstance(error, OSError):
-            reason = "no space left on the device" if error.errno in (errno.ENOSPC, errno.EDQUOT) else error.strerror
-            raise Stop(f"error: {reason} writing {path}", 1) from None
-        raise
-
-
-def torch_bytes(obj):
-    buffer = io.BytesIO()
-    torch.save(obj, buffer)
-    return buffer.getbuffer()
 
 
 class Run:
-    """A training run: its folder, counters, progress rows, clocks and the stop a signal asks for. `state`
-    holds what a checkpoint saves besides them: agent, optimizers, buffer, rng (numpy) and the envs."""
+    """A run's folder, counters, rows, clocks and the stop a signal asks for; `state`: the rest a checkpoint holds."""
 
     def __init__(self, p, args, checkpoint, state, **counts):
         self.p, self.args, self.checkpoint, self.state, self.counts = p, args, checkpoint, state, counts
-        self.rows, self.done, self.saved, self.signum = [], 0, 0, None
+        self.rows, self.done, self.saved, self.signum, self.testing, self.lock = [], 0, 0, None, False, None
 
     def __enter__(self):
-        self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
+        self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in SIGNALS
+                         if signal.getsignal(signum) is not signal.SIG_IGN}  # nohup's SIGHUP stays ignored
         try:
-            if self.checkpoint is None:
-                self.dir = make_run_dir(self.p, self.args)
+            self.dir = make_run_dir(self.p, self.args) if self.checkpoint is None else Path(self.args.resume)
+            try:  # held while this process trains the folder; the OS lets go when the process dies
+                self.lock = open(self.dir / ".lock", "a+")
+                fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                self.p.error(f"{self.dir} is being trained by process {(self.dir / '.lock').read_text()}")
+            except OSError as error:  # a filesystem without locks (NFS nolock, Lustre without flock)
+                say(f"warning: {self.dir} is not locked ({error.strerror})", sys.stderr)
             else:
-                self.dir = Path(self.args.resume)
+                self.lock.truncate(0)
+                print(os.getpid(), file=self.lock, end="", flush=True)
+            if self.checkpoint is not None:
                 self.restore(self.checkpoint)
         except BaseException as error:  # __exit__ is not called for __enter__: its one line, its handlers
             self.__exit__(type(error), error, None)
@@ -693,25 +643,25 @@ class Run:
     def __exit__(self, kind, error, traceback):
         for signum, handler in self.handlers.items():
             signal.signal(signum, handler)
+        if self.lock:  # lets go of the folder
+            self.lock.close()
         if isinstance(error, Stop):  # one line: the reason, how far the run got and how to go on
-            print(f"{error}; {self.hint()}", file=sys.stderr, flush=True)
-            raise SystemExit(error.exit_code) from None
+            where = f"stopped after {self.done} of {self.args.iterations} iterations"
+            if self.saved and (self.dir / "checkpoint.pt").is_file():
+                where += (f"; last checkpoint after {self.saved}; resume with: python "
+                          f"{shlex.quote(os.path.relpath(__file__))} --resume {shlex.quote(str(self.dir))}")
+            else:
+                where += f"; no checkpoint (one every {self.args.checkpoint_every} iterations): start it again"
+            say(f"{error.args[0]}; {where}", sys.stderr)
+            raise SystemExit(error.args[1]) from None
 
     def on_signal(self, signum, frame):
         """While training, the first signal asks for a stop after the iteration, with a checkpoint of it."""
-        if self.signum is not None or self.done >= self.args.iterations:
+        if self.signum is not None or self.testing:
             raise Stop(f"interrupted by {signal.Signals(signum).name}", 128 + signum)
         self.signum = signum
-        print(f"{signal.Signals(signum).name}: stopping after this iteration, with a checkpoint "
-              "(a second signal stops at once)", file=sys.stderr, flush=True)
-
-    def hint(self):
-        where = f"stopped after {self.done} of {self.args.iterations} iterations; "
-        if not self.saved:
-            return where + f"no checkpoint written (one every {self.args.checkpoint_every} iterations): " \
-                "start the run again"
-        return where + (f"last checkpoint after {self.saved}; resume with: "
-                        f"python {ALGO}.py --resume {shlex.quote(str(self.dir))}")
+        say(f"{signal.Signals(signum).name}: stopping after this iteration, with a checkpoint "
+            "(a second signal stops at once)", sys.stderr)
 
     def new_row(self, iteration, losses):
         """The iteration's progress row. A non-finite loss or weight ends the run here, before it evaluates."""
@@ -722,12 +672,10 @@ class Run:
         row.update(self.counts, **losses)
         row["inference_window_max"] = max(map(buffer.num_inference_transitions, range(len(buffer.tasks))))
         bad = [key for key, value in losses.items() if not math.isfinite(value)]
-        if not bad and not all(torch.isfinite(p).all() for p in self.state["agent"].parameters()):
-            bad = ["network weight"]
-        if bad:  # the row is logged, but no checkpoint of the diverged state
-            self.rows.append(row)
-            write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
-            sys.exit(f"error: non-finite {bad[0]} at iteration {iteration}; stopping (run folder {self.dir} kept)")
+        if bad or not all(torch.isfinite(p).all() for p in self.state["agent"].parameters()):
+            write_atomically(self.dir / "progress.csv", progress_bytes(self.rows + [row]))  # no checkpoint of it
+            sys.exit(f"error: non-finite {(bad or ['network weight'])[0]} at iteration {iteration}; stopping "
+                     f"(run folder {self.dir} kept)")
         return row
 
     def log(self, row):
@@ -738,18 +686,18 @@ class Run:
         last_eval = [f"{r[f'eval_return_ep{e + 1}']:.1f}" for r in self.rows if "eval_return_ep1" in r
                      for e in range(self.args.eval_episodes)][-self.args.eval_episodes:]
         elapsed, left = max(row["wall_time_s"], 1e-9), self.args.iterations - self.done
-        print(f"iter {self.done}/{self.args.iterations} | env steps {row['env_steps']} | "
-              f"{row['env_steps'] / elapsed:.0f} steps/s | eval return/ep {' '.join(last_eval) or '-'} | "
-              f"ETA {elapsed / self.done * left / 60:.1f} min", flush=True)
-        stopping = self.signum  # read once: a signal from here on stops the run after the next iteration
-        if self.done % self.args.checkpoint_every == 0 or self.done == self.args.iterations or stopping:
+        say(f"iter {self.done}/{self.args.iterations} | env steps {row['env_steps']} | "
+            f"{row['env_steps'] / elapsed:.0f} steps/s | eval return/ep {' '.join(last_eval) or '-'} | "
+            f"ETA {elapsed / self.done * left / 60:.1f} min")
+        if self.done % self.args.checkpoint_every == 0 or self.done == self.args.iterations or self.signum:
             self.save()
-        if stopping:
-            raise Stop(f"interrupted by {signal.Signals(stopping).name}", 128 + stopping)
+        if self.signum:  # also a signal that came while the checkpoint was written: the run stops with it
+            if self.saved < self.done:
+                self.save()
+            raise Stop(f"interrupted by {signal.Signals(self.signum).name}", 128 + self.signum)
 
     def save(self):
-        """checkpoint.pt: everything the rest of the run depends on. Evaluation keeps no state between calls
-        (each builds its envs and generator from the run seed), so it needs none here."""
+        """checkpoint.pt: all the rest of the run depends on (evaluation keeps no state: each builds its own)."""
         agent, optimizers, buffer, rng, envs = map(self.state.get, ("agent", "optimizers", "buffer", "rng", "envs"))
         state = {"algo": ALGO, "command_line": self.args.command_line, "config": vars(self.args),
                  "model": agent.state_dict(), "loop": dict(self.counts, iteration=self.done, rows=self.rows),
@@ -758,13 +706,23 @@ class Run:
                  "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
                          "cuda": torch.cuda.get_rng_state_all() if self.args.device == "cuda" else [],
                          "envs": [env.rng_state() for env in envs]}}
-        write_atomically(self.dir / "checkpoint.pt", torch_bytes(state))
+        try:
+            write_atomically(self.dir / "checkpoint.pt", state)
+        except Stop as error:  # the last checkpoint is only a safety net for the final test, which needs less room
+            if self.done < self.args.iterations or self.signum:
+                raise
+            say(f"{error.args[0]}; going on to the final test without it", sys.stderr)
+            return
         self.saved = self.done  # only once it is on disk: a signal while writing names the one before
 
     def restore(self, checkpoint):
         """--resume: the training state and counters of checkpoint.pt, progress.csv cut back to its rows."""
         agent, optimizers, buffer, rng, envs = map(self.state.get, ("agent", "optimizers", "buffer", "rng", "envs"))
         try:
+            loop = checkpoint["loop"]
+            iteration = loop["iteration"]
+            if not (isinstance(iteration, int) and len(loop["rows"]) == iteration <= self.args.iterations):
+                raise ValueError(f"its loop counters do not fit {self.args.iterations} iterations")
             agent.load_state_dict(checkpoint["model"])
             for name, optimizer in optimizers.items():
                 optimizer.load_state_dict(checkpoint["optimizers"][name])
@@ -775,33 +733,34 @@ class Run:
                 torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
             for env, env_state in zip(envs, checkpoint["rng"]["envs"], strict=True):
                 env.set_rng_state(env_state)
-            self.rows, self.done = checkpoint["loop"]["rows"], checkpoint["loop"]["iteration"]
-            self.counts.update({key: checkpoint["loop"][key] for key in self.counts})
-        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            self.rows, self.done = loop["rows"], loop["iteration"]
+            self.counts.update({key: loop[key] for key in self.counts})
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:  # hand-edited or from other code
+            reason = str(error).partition("\n")[0]
             self.p.error(f"--resume: {self.dir / 'checkpoint.pt'} does not fit the run built from its config "
-                         f"({type(error).__name__})")
+                         f"({type(error).__name__}: {reason})")
         self.saved = self.done
-        write_atomically(self.dir / "config.json", run_config(self.args))
+        (self.dir / "adaptation.npz").unlink(missing_ok=True)  # a final test without model.pt is redone
         write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
-        print(f"resumed {self.dir} after iteration {self.done} of {self.args.iterations}", flush=True)
+        say(f"resumed {self.dir} after iteration {self.done} of {self.args.iterations}")
 
     def finish(self):
         """The final test, then model.pt (after adaptation.npz: a model.pt means the run is complete)."""
+        self.testing = True  # a signal now stops the run at once; the last checkpoint holds its trained agent
+        if self.signum:
+            raise Stop(f"interrupted by {signal.Signals(self.signum).name}", 128 + self.signum)
         final_test(self.state["agent"], self.args, self.dir / "adaptation.npz", self.state["buffer"])
         model = {"algo": ALGO, "command_line": self.args.command_line, "model": self.state["agent"].state_dict()}
-        write_atomically(self.dir / "model.pt", torch_bytes(model))  # what --eval-only reads
-        print(f"run folder: {self.dir}")
+        write_atomically(self.dir / "model.pt", model)  # what --eval-only reads
+        say(f"run folder: {self.dir}")
         return self.dir
 
 
 def progress_bytes(rows):
-    """progress.csv: one row per iteration; the columns are the rows' keys in order (evaluation columns from
-    the first evaluated row), so a new loss is one line in an update function."""
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=list(dict.fromkeys(key for row in rows for key in row)))
-    writer.writeheader()
-    writer.writerows(rows)
-    return text.getvalue().encode()
+    """progress.csv: a row per iteration; its columns, the rows' keys in order (eval columns from the first)."""
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    lines = [columns] + [[str(row.get(column, "")) for column in columns] for row in rows]
+    return "".join(",".join(line) + "\r\n" for line in lines).encode()
 
 
 def mean_losses(losses):
@@ -821,40 +780,34 @@ def evaluation_columns(result, env, episodes):
 
 
 def final_test(agent, args, path, buffer=None):
-    """The final adaptation test (20 test tasks x --final-runs runs x --eval-episodes; with the buffer also
-    the representation shift's latents), saved compressed."""
+    """The final adaptation test (20 test tasks x --final-runs x --eval-episodes; the shift's latents), compressed."""
     result = evaluate(agent, args, "test", args.final_runs, buffer)
-    npz = io.BytesIO()
-    np.savez_compressed(npz, **result)
-    write_atomically(path, npz.getbuffer())
-    for key in ("returns", "success", "speed_error", "final_distance"):
-        if key in result:
-            print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
-    print(f"wrote {path}")
+    np.savez_compressed(npz := io.BytesIO(), **result)
+    write_atomically(path, npz.getvalue())
+    for key in [key for key in ("returns", "success", "speed_error", "final_distance") if key in result]:
+        say(f"final adaptation, {key} per episode: " + " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
+    say(f"wrote {path}")
     return result
 
 
 def eval_only(p, args, checkpoint):
-    """--eval-only PATH: the final test of a saved agent, beside PATH or, with --out DIR, as a run folder in DIR
-    (the recorded config and a copy of the training's progress.csv) that analyze.py reads."""
+    """--eval-only PATH: a saved agent's final test as a new run folder in --out (by default the run's)."""
     source, env = Path(args.eval_only), make_env(args.env)
     agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], args).to(args.device)
     try:
         agent.load_state_dict(checkpoint["model"])
     except (TypeError, ValueError, RuntimeError) as error:  # weights that do not fit the recorded config
         p.error(f"--eval-only: {source} does not match the network built from its config ({type(error).__name__})")
-    path = source.parent / f"adaptation_eval_{time.time_ns()}.npz"
-    if args.out is None and not os.access(source.parent, os.W_OK):  # before the test, which takes minutes
-        p.error(f"--eval-only: cannot write beside {source}; --out DIR writes a run folder there")
-    if args.out is not None:
-        if not (source.parent / "progress.csv").is_file():
-            p.error(f"--eval-only --out: no progress.csv beside {source} (a run folder for analyze.py needs it)")
-        path = make_run_dir(p, args) / "adaptation.npz"
-        write_atomically(path.parent / "progress.csv", (source.parent / "progress.csv").read_bytes())
+    if not (source.parent / "progress.csv").is_file():
+        p.error(f"--eval-only: no progress.csv beside {source} (a run folder for analyze.py needs it)")
+    # A checkpoint of a stopped run trained fewer iterations than its config says (model.pt: all of them).
+    args.trained_iterations = checkpoint["loop"]["iteration"] if "loop" in checkpoint else args.iterations
+    run_dir = make_run_dir(p, args)
     try:
-        return final_test(agent, args, path)
+        write_atomically(run_dir / "progress.csv", (source.parent / "progress.csv").read_bytes())
+        return final_test(agent, args, run_dir / "adaptation.npz")
     except (Stop, KeyboardInterrupt) as error:
-        sys.exit(f"{error or 'interrupted by SIGINT'}; the final test was not written")
+        sys.exit(f"{error.args[0] if error.args else 'interrupted by SIGINT'}; no final test in {run_dir}")
 
 
 if __name__ == "__main__":

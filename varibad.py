@@ -7,24 +7,15 @@ a BAMDP rollout; a reward decoder trains it through the ELBO; SAC acts on s + be
 strategy acts only inside `MultiTaskBuffer` (buffers.py): with `--memory short` the VAE trains on a
 task's latest rollouts, with `--memory long` on its whole history; the RL batch holds all of a task's
 data in both, and only its latest round in `short-all`.
-Read top to bottom like pearl.py: hyperparameters, networks, losses, data collection, evaluation, the
-training loop (`main`) and the checks of the settings; the plumbing below them is the same in pearl.py.
+Read top to bottom: settings, networks, losses, collection, evaluation, `main`; the plumbing below is pearl.py's.
 """
 
 import argparse
-import contextlib
-import csv
-import errno
-import importlib.metadata  # the MuJoCo version, without importing MuJoCo here
-import io
-import json
 import math
-import os
-import shlex
-import signal
 import sys
 import time
 from pathlib import Path
+import contextlib, errno, fcntl, importlib.metadata, io, json, os, shlex, signal  # noqa: E401  (the plumbing's)
 
 import gymnasium
 import numpy as np
@@ -39,23 +30,17 @@ ALGO = "varibad"
 # Per-env defaults, a CPU-sized budget (RESULTS.md says how each was chosen; the README gives the paper's).
 # The ant refreshes the beliefs every 10 iterations: re-encoding a long memory's history (4.4 M transitions
 # at the end) costs more than an iteration.
-ENV_DEFAULTS = {
-    "point": dict(iterations=200, gamma=0.9, alpha=0.01, rl_updates_per_iter=250, vae_updates_per_iter=25,
-                  tasks_per_iter=5, refresh_every=1, eval_every=10, checkpoint_every=100, sample_test_actions=False),
-    "point-dense": dict(iterations=100, gamma=0.99, alpha=0.1, rl_updates_per_iter=250, vae_updates_per_iter=25,
-                        tasks_per_iter=5, refresh_every=1, eval_every=10, checkpoint_every=100,
-                        sample_test_actions=False),
-    "cheetah": dict(iterations=60, gamma=0.99, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=25,
-                    tasks_per_iter=3, refresh_every=1, eval_every=10, checkpoint_every=40, sample_test_actions=False),
-    "ant": dict(iterations=1100, gamma=0.99, alpha=0.2, rl_updates_per_iter=500, vae_updates_per_iter=10,
-                tasks_per_iter=10, refresh_every=10, eval_every=25, checkpoint_every=40,
+ENV_DEFAULTS = {  # over the flags' own defaults
+    "point": dict(iterations=200, gamma=0.9, alpha=0.01, rl_updates_per_iter=250, checkpoint_every=100),
+    "point-dense": dict(iterations=100, alpha=0.1, rl_updates_per_iter=250, checkpoint_every=100),
+    "cheetah": dict(iterations=60, tasks_per_iter=3),
+    "ant": dict(iterations=1100, vae_updates_per_iter=10, tasks_per_iter=10, refresh_every=10, eval_every=25,
                 sample_test_actions=True),  # the policy's mean action stands still
 }
 
 
 def parse_args(argv=None):
-    """The parser, the run's settings (--help shows the chosen --env's defaults) and, for --resume and
-    --eval-only, the checkpoint whose recorded command line they re-parse."""
+    """The parser and the run's settings (--env X --help shows X's); for --resume and --eval-only, the checkpoint."""
     p = argparse.ArgumentParser(prog=f"{ALGO}.py", description=__doc__, formatter_class=HelpFormatter,
                                 allow_abbrev=False)  # flags spelled out, so that analyze.py plan can match them
     p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
@@ -65,14 +50,12 @@ def parse_args(argv=None):
     p.add_argument("--iterations", type=int_in(1, 10**7), help="training iterations")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped run from its checkpoint.pt")
-    p.add_argument("--eval-only", metavar="PATH", help="re-run the final adaptation test of a model.pt or "
-                   "checkpoint.pt, beside it or, with --out, as a new run folder")
-    p.add_argument("--eval-every", type=int_in(1, 10**7), help="iterations between periodic evaluations")
+    p.add_argument("--eval-only", metavar="PATH", help="the final test of a model.pt or checkpoint.pt, as a new run")
+    p.add_argument("--eval-every", type=int_in(1, 10**7), default=10, help="iterations between periodic evaluations")
     p.add_argument("--eval-runs", type=int_in(1, 200), default=1, help="runs per test task in a periodic evaluation")
     p.add_argument("--eval-episodes", type=int_in(1, 100), default=5, help="episodes per test run")
-    p.add_argument("--final-runs", type=int_in(1, 200), default=10, help="runs per test task in the final test "
-                   "(paper: 40)")
-    p.add_argument("--sample-test-actions", action=argparse.BooleanOptionalAction,
+    p.add_argument("--final-runs", type=int_in(1, 200), default=10, help="runs per test task, final test (paper: 40)")
+    p.add_argument("--sample-test-actions", action=argparse.BooleanOptionalAction, default=False,
                    help="the tests act on actions sampled from the policy, not on its mean (BOReL's test)")
     # Model
     p.add_argument("--latent-dim", type=int_in(1, 256), default=5, help="size of the belief's mean and log variance")
@@ -83,39 +66,36 @@ def parse_args(argv=None):
     p.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate of actor and alpha")
     p.add_argument("--critic-lr", type=positive_float, help="Adam learning rate of the critics (default: --lr)")
     p.add_argument("--vae-lr", type=positive_float, default=1e-3, help="Adam learning rate of encoder and decoder")
-    p.add_argument("--gamma", type=positive_float, help="discount")
+    p.add_argument("--gamma", type=positive_float, default=0.99, help="discount")
     p.add_argument("--tau", type=positive_float, default=0.005, help="target network smoothing")
-    p.add_argument("--alpha", type=positive_float, help="entropy temperature")
+    p.add_argument("--alpha", type=positive_float, default=0.2, help="entropy temperature")
     p.add_argument("--autotune", action=argparse.BooleanOptionalAction, default=False,
                    help="learn alpha towards entropy -act_dim")
     # The reconstruction term is a mean over decoded steps (as in BOReL). BOReL's point robot uses a KL
     # weight of 0.1; it adapted worse on a tuning seed, hence 0.01 (RESULTS.md, "Tuning runs").
     p.add_argument("--kl-weight", type=float, default=0.01, help="weight of KL(q_t || q_t-1) in the ELBO")
-    p.add_argument("--elbo-terms", type=int_in(0, 10**5), default=20,
-                   help="belief steps t decoded per rollout (0: all)")
+    p.add_argument("--elbo-terms", type=int_in(0, 10**5), default=20, help="belief steps decoded per rollout (0: all)")
     p.add_argument("--stale-beliefs", action=argparse.BooleanOptionalAction, default=False,
                    help="SAC uses the beliefs computed at collection time (BOReL) instead of refreshed ones")
-    p.add_argument("--refresh-every", type=int_in(1, 10**6), help="iterations between belief refreshes (each "
-                   "re-encodes every stored rollout, a cost that grows with a long memory's history)")
+    p.add_argument("--refresh-every", type=int_in(1, 10**6), default=1, help="iterations between belief refreshes "
+                   "(each re-encodes every stored rollout, a cost that grows with a long memory's history)")
     # Data collection and updates, per iteration
     p.add_argument("--episodes-per-task", type=int_in(1, 100), default=2, help="episodes of one BAMDP rollout")
     p.add_argument("--initial-rollouts", type=int_in(1, 1000), default=1,
                    help="random-action rollouts per train task at iteration 0 (BOReL: 5)")
     p.add_argument("--rollouts-per-task", type=int_in(1, 1000), default=1,
                    help="rollouts per sampled task and iteration (BOReL: 5)")
-    p.add_argument("--tasks-per-iter", type=int_in(1, 1000),
-                   help="train tasks given new data per iteration")
-    p.add_argument("--rl-updates-per-iter", type=int_in(1, 10**6), help="SAC steps per iteration")
-    p.add_argument("--vae-updates-per-iter", type=int_in(1, 10**6), help="ELBO steps per iteration")
+    p.add_argument("--tasks-per-iter", type=int_in(1, 1000), default=5, help="train tasks given new data per iteration")
+    p.add_argument("--rl-updates-per-iter", type=int_in(1, 10**6), default=500, help="SAC steps per iteration")
+    p.add_argument("--vae-updates-per-iter", type=int_in(1, 10**6), default=25, help="ELBO steps per iteration")
     p.add_argument("--meta-batch", type=int_in(1, 1000), default=8, help="tasks per SAC step")
     p.add_argument("--batch-size", type=int_in(1, 8192), default=128, help="RL transitions per task")
     p.add_argument("--vae-batch", type=int_in(1, 4096), default=16, help="rollouts per VAE step")
     p.add_argument("--buffer-capacity", type=int_in(1, 10**7), default=100_000, help="transitions per task (FIFO)")
     # The machine
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device")
-    p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (two are several times "
-                   "slower beside another busy process: tests/benchmark.py busy)")
-    p.add_argument("--checkpoint-every", type=int_in(1, 10**7), help="iterations between checkpoints (and the last)")
+    p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (tests/benchmark.py busy)")
+    p.add_argument("--checkpoint-every", type=int_in(1, 10**7), default=40, help="iterations between checkpoints")
     return resolve(p, argv)
 
 
@@ -227,10 +207,8 @@ def as_tensors(batch, device):
 
 # ----------------------------------------------------------------------------- losses
 def elbo_loss(agent, rollouts, elbo_terms, kl_weight, rng):
-    """Negative ELBO of whole rollouts [B, T, ...] (VariBAD eq. 10).
-
-    For each belief step t in 0..T (or a random subset of `elbo_terms` of them), z_t ~ q_t decodes all
-    T rewards of the rollout, past and future; KL(q_t || q_t-1) keeps consecutive beliefs close, q_-1 = N(0, I)."""
+    """Negative ELBO of whole rollouts [B, T, ...] (VariBAD eq. 10): for each belief step t in 0..T (or `elbo_terms`
+    of them), z_t ~ q_t decodes all T rewards, past and future; KL(q_t || q_t-1) with q_-1 = N(0, I)."""
     belief = agent.encoder(rollouts["action"], rollouts["reward"], rollouts["next_obs"])
     mu, logvar = belief.chunk(2, -1)  # [B, T + 1, latent]
     batch, horizon = rollouts["reward"].shape
@@ -251,17 +229,14 @@ def elbo_loss(agent, rollouts, elbo_terms, kl_weight, rng):
 
 def make_optimizers(agent, args):
     """Adam for each loss; the VAE (encoder and decoder) has its own, and SAC never trains the encoder."""
-    return {
-        "critic": torch.optim.Adam(agent.critic.parameters(), lr=args.critic_lr),
-        "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
-        "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr),
-        "vae": torch.optim.Adam(list(agent.encoder.parameters()) + list(agent.decoder.parameters()), lr=args.vae_lr),
-    }
+    vae = list(agent.encoder.parameters()) + list(agent.decoder.parameters())
+    return {"critic": torch.optim.Adam(agent.critic.parameters(), lr=args.critic_lr),
+            "actor": torch.optim.Adam(agent.actor.parameters(), lr=args.lr),
+            "alpha": torch.optim.Adam([agent.log_alpha], lr=args.lr), "vae": torch.optim.Adam(vae, lr=args.vae_lr)}
 
 
 def sac_update(agent, optimizers, buffer, args, rng, target_entropy):
-    """One SAC step on s + stored belief for a meta-batch of train tasks (belief fixed: no RL gradient
-    reaches the encoder, as in VariBAD)."""
+    """One SAC step on s + stored belief for a meta-batch of train tasks (no RL gradient reaches the encoder)."""
     tasks = rng.choice(len(buffer.tasks), size=args.meta_batch, replace=False)
     batch = [buffer.sample_transitions(t, args.batch_size, rng) for t in tasks]
     batch = as_tensors({k: np.concatenate([b[k] for b in batch]) for k in batch[0]}, args.device)
@@ -269,8 +244,7 @@ def sac_update(agent, optimizers, buffer, args, rng, target_entropy):
     state = torch.cat([batch["obs"], batch["belief"]], -1)
     next_state = torch.cat([batch["next_obs"], batch["next_belief"]], -1)
 
-    # Critic: soft Bellman error; `done` (= terminated) is always 0, so we bootstrap at the time limit
-    # and across the episodes of a BAMDP rollout.
+    # Critic: soft Bellman error; `done` is always 0: we bootstrap at the time limit and across episodes
     with torch.no_grad():
         next_action, next_log_prob = agent.actor(next_state)
         q1_next, q2_next = agent.critic_target(torch.cat([next_state, next_action], -1))
@@ -315,10 +289,7 @@ def vae_update(agent, optimizer, buffer, args, rng):
 
 @torch.no_grad()
 def refresh_beliefs(agent, buffer, device):
-    """Recompute every stored belief with the current encoder. A belief stored at collection time was
-    made by an older encoder, whose latent code means something else by now, so SAC learns to ignore it;
-    re-encoding the (short, 2-episode) rollouts every --refresh-every iterations keeps SAC's input consistent
-    (--stale-beliefs skips it, as BOReL does)."""
+    """Re-encode every stored belief: an older encoder's code means something else now (--stale-beliefs: BOReL's)."""
     def encode(rollouts):
         x = as_tensors({k: rollouts[k] for k in ("action", "reward", "next_obs")}, device)
         beliefs = agent.encoder(x["action"], x["reward"], x["next_obs"]).cpu().numpy()  # [n, T + 1, 2L]
@@ -330,12 +301,8 @@ def refresh_beliefs(agent, buffer, device):
 # ----------------------------------------------------------------------------- data collection
 @torch.no_grad()
 def rollout(agent, envs, num_episodes, device, deterministic=False, random_actions=False, generator=None):
-    """A BAMDP rollout of `num_episodes` episodes in every env in lockstep; arrays [n_envs, E * H, ...].
-    Sampled actions draw from `generator` (None: the training RNG).
-
-    The belief starts at the prior and is carried across the episodes; it is reset only here, when a
-    new rollout begins. Each transition stores the belief before and after it (refresh_beliefs later
-    recomputes them with the newer encoder, unless --stale-beliefs)."""
+    """A BAMDP rollout of `num_episodes` episodes in every env in lockstep; arrays [n_envs, E * H, ...]. The
+    belief starts at the prior and is carried across the episodes; each transition stores it before and after."""
     n = len(envs)
     hidden = torch.zeros(n, agent.encoder.hidden_size, device=device)
     belief = agent.encoder.belief(hidden)
@@ -383,9 +350,8 @@ def collect(agent, envs, tasks, buffer, num_rollouts, args, random_actions=False
 # ----------------------------------------------------------------------------- evaluation
 @torch.no_grad()
 def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, sample_actions=False):
-    """Meta-test: one rollout of `num_episodes` episodes from the prior belief, updated every step and carried
-    across all episodes. `test_envs` holds tasks x runs envs (task-major, envs.make_test_envs). Actions are
-    the policy's mean (BOReL's test), or with `sample_actions` (--sample-test-actions) drawn from it."""
+    """Meta-test on tasks x runs envs (task-major): one rollout of `num_episodes` episodes from the prior belief.
+    Actions: the policy's mean (BOReL's test) or, with `sample_actions`, drawn from it."""
     horizon = test_envs[0].max_episode_steps
     data = rollout(agent, test_envs, num_episodes, device, deterministic=not sample_actions, generator=generator)
     per_episode = {key: value.reshape(len(test_envs), num_episodes, horizon, *value.shape[2:])
@@ -402,11 +368,9 @@ def adaptation_test(agent, test_envs, runs, num_episodes, device, generator, sam
 
 @torch.no_grad()
 def representation_shift(agent, buffer, args, purpose):
-    """The paper's proposed mechanism, measured: do the beliefs the VAE was trained on differ from those it
-    forms at test time? For each train task in SHIFT_TASKS, the belief after a stored rollout drawn from the
-    task's memory window (training-style, as the VAE draws them; a second draw is the noise floor) against
-    the belief after as many steps of an adaptation rollout on it (test-time: from the prior belief, actions
-    as the test takes them). Own seeds: it never draws from the training RNG."""
+    """The paper's proposed mechanism: for each train task in SHIFT_TASKS, the belief after a stored rollout from
+    the memory window (as the VAE draws them; a second draw is the noise floor) against the belief after as
+    many steps of an adaptation rollout. Own seeds, never the training RNG."""
     shift_envs = make_shift_envs(args.env, args.seed, purpose)
     beliefs = []
     for stream in ("shift-agent", "shift-floor"):
@@ -426,8 +390,7 @@ def representation_shift(agent, buffer, args, purpose):
 
 
 def evaluate(agent, args, purpose, runs, buffer=None):
-    """The adaptation test on fresh test envs with their own seeds (never the training RNG), and with the
-    buffer the representation shift."""
+    """The adaptation test on fresh test envs, own seeds (never the training RNG); with the buffer, the shift."""
     test_envs = make_test_envs(args.env, args.seed, purpose, runs)
     result = adaptation_test(agent, test_envs, runs, args.eval_episodes, args.device,
                              test_generator(args, purpose, "agent"), args.sample_test_actions)
@@ -454,13 +417,12 @@ def main(argv=None):
     optimizers = make_optimizers(agent, args)
     buffer = MultiTaskBuffer(len(train_tasks), memory=args.memory, capacity=args.buffer_capacity)
     target_entropy = -float(act_dim)
-    print("config:", " ".join(f"{key}={value}" for key, value in vars(args).items() if key != "command_line"))
+    say("config: " + " ".join(f"{key}={value}" for key, value in vars(args).items() if key != "command_line"))
 
     state = dict(agent=agent, optimizers=optimizers, buffer=buffer, rng=rng, envs=envs)  # what a checkpoint holds
     with Run(parser, args, checkpoint, state, env_steps=0, updates=0, vae_updates=0) as run:
         for iteration in range(run.done, args.iterations):
-            # 1. Collect. BOReL: first random-action rollouts of every train task (VAE data), len(envs) at a
-            # time; then new rollouts of a few tasks per iteration (short memory forgets their old ones here)
+            # 1. Collect (BOReL): at first random-action rollouts of every train task, then new ones for a few tasks
             if iteration == 0:
                 for first in range(0, len(train_tasks), len(envs)):
                     tasks = list(range(first, min(first + len(envs), len(train_tasks))))
@@ -492,8 +454,7 @@ def main(argv=None):
 # ----------------------------------------------------------------------------- settings checks
 def check_args(p, args):
     """Reject settings that would fail later, before any run folder exists."""
-    if args.critic_lr is None:  # recorded as the value used, so runs from before the flag match
-        args.critic_lr = args.lr
+    args.critic_lr = args.critic_lr or args.lr  # recorded as the value used, so runs from before the flag match
     env = make_env(args.env)
     num_train_tasks, horizon = len(env.train_tasks), env.max_episode_steps
     if max(args.meta_batch, args.tasks_per_iter) > num_train_tasks:
@@ -510,10 +471,11 @@ def check_args(p, args):
 # ============================================================================= plumbing
 # Everything below is the same in pearl.py and varibad.py (tests/test_checkpoints.py checks it) and is not
 # part of the algorithm: argument types, the recorded command line, run folders, files written whole,
-# checkpoints and resume, Ctrl-C / SIGTERM, the progress log, the final test and --eval-only.
+# checkpoints and resume, signals, the progress log, the final test and --eval-only.
 OWN_FLAGS = {"--resume": ("--threads", "--device"),  # what each mode takes besides the recorded command line
              "--eval-only": ("--final-runs", "--threads", "--device", "--out", "--sample-test-actions",
                              "--no-sample-test-actions")}
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C; kill or a job's time limit; a closed terminal
 
 
 def int_in(low, high):
@@ -526,8 +488,9 @@ def int_in(low, high):
 
 
 def positive_float(text):
-    if not 0 < float(text) < math.inf:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    """An argparse type: a number in (0, 1e6]; a larger one overflows float32 in Adam's first step."""
+    if not 0 < float(text) <= 1e6:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1e6], got {text}")
     return float(text)
 
 
@@ -546,138 +509,129 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 
 def resolve(p, argv):
-    """A new run parses argv over the chosen --env's defaults. --resume RUN_DIR and --eval-only PATH re-parse
-    the command line the run recorded, with the few flags they take after it (argparse keeps the last one)."""
+    """argv over the --env's defaults; --resume and --eval-only re-parse the recorded command line plus their
+    own few flags (argparse keeps the last). The run's command line: every flag with its resolved value."""
     argv = sys.argv[1:] if argv is None else list(argv)
     early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     for flag in ("--env", "--resume", "--eval-only"):
         early.add_argument(flag)
     first, checkpoint = early.parse_known_args(argv)[0], None
-    if first.resume and first.eval_only:
-        p.error("--resume and --eval-only exclude each other")
     mode = "--resume" if first.resume else "--eval-only" if first.eval_only else None
     if mode:
-        given = [arg.split("=")[0] for arg in argv if arg.startswith("--")]
-        refused = [flag for flag in given if flag not in (mode, *OWN_FLAGS[mode])]
+        refused = [arg.split("=")[0] for arg in argv if arg.startswith("--") and arg.split("=")[0] not in
+                   (mode, *OWN_FLAGS[mode])]
         if refused:
             p.error(f"{mode} uses the recorded settings; {', '.join(refused)} would be ignored "
                     f"(it takes only {', '.join(OWN_FLAGS[mode])})")
         path = Path(first.resume) / "checkpoint.pt" if first.resume else Path(first.eval_only)
-        try:
-            found = "is a file" if path.is_file() else "is not a file" if path.exists() else "does not exist"
-        except OSError as error:  # e.g. a name longer than the OS allows
-            found = f"is not usable ({error.strerror})"
-        if found != "is a file":
-            p.error(f"{mode}: {path} {found}" + (" (a run stopped before its first checkpoint starts again)"
-                                                 if first.resume else ""))
         try:  # weights_only: tensors and plain data only, so opening a file cannot run code
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as error:  # noqa: BLE001  (truncated, not a torch file, pickled objects, ...)
-            p.error(f"{mode}: {path} is not a readable checkpoint (torch.load failed: {type(error).__name__})")
+        except Exception as error:  # noqa: BLE001  (missing, a folder, truncated, not a torch file, ...)
+            reason = error.strerror if isinstance(error, OSError) else \
+                f"not a readable checkpoint (torch.load failed: {type(error).__name__})"
+            p.error(f"{mode}: {path}: {reason}"
+                    + (" (a run stopped before its first checkpoint starts again)" if first.resume else ""))
         if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == ALGO and "model" in checkpoint
-                and isinstance(checkpoint.get("command_line"), list)):
+                and isinstance(checkpoint.get("command_line"), list)
+                and isinstance(checkpoint.get("config", {}), dict)):
             p.error(f"{mode}: {path} is not a {ALGO}.py checkpoint of this version (older ones: use their code)")
-        argv = checkpoint["command_line"] + argv
+        if mode == "--resume" and (path.parent / "model.pt").exists():
+            p.error(f"--resume: {path.parent} is finished (its final test and model.pt are written)")
+        typed_out = "--out" in [arg.split("=")[0] for arg in argv]
+        argv = [str(arg) for arg in checkpoint["command_line"]] + argv
         first = early.parse_known_args(argv)[0]
     p.set_defaults(**ENV_DEFAULTS.get(first.env or p.get_default("env"), {}))
     args = p.parse_args(argv)
     check_args(p, args)
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda requested but CUDA is not available")
-    if mode == "--eval-only" and "--out" not in given:
-        args.out = None  # the retest goes beside PATH
-    if mode == "--resume" and (path.parent / "model.pt").exists():
-        p.error(f"--resume: {path.parent} is finished (its final test and model.pt are written)")
-    args.command_line = recorded_command_line(p, args)
+    if mode == "--eval-only" and not typed_out:
+        args.out = str(Path(args.eval_only).resolve().parent.parent)  # beside the tested run's folder
+    if mode == "--resume":  # other threads or another device sum in another order: not the run left alone
+        trained_on = [checkpoint["config"].get(key) for key in ("threads", "device")]
+        if trained_on != [args.threads, args.device]:
+            p.error(f"--resume: the run trained on --threads {trained_on[0]} --device {trained_on[1]}; "
+                    "other values would not give the numbers of the run left alone")
+    args.command_line = []  # a run is its command line
+    for action in p._actions[1:]:  # after --help
+        value = getattr(args, action.dest)
+        if value is not None and action.dest not in ("resume", "eval_only"):
+            on_off = isinstance(action, argparse.BooleanOptionalAction)
+            args.command_line += [action.option_strings[0 if value else 1]] if on_off else \
+                [action.option_strings[0], str(value)]
     return p, args, checkpoint
 
 
-def recorded_command_line(p, args):
-    """Every flag with its resolved value (a run is its command line), less --resume and --eval-only."""
-    line = []
-    for action in p._actions:
-        value = getattr(args, action.dest, None)
-        if action.option_strings and value is not None and action.dest not in ("resume", "eval_only"):
-            if isinstance(action, argparse.BooleanOptionalAction):
-                line.append(action.option_strings[0 if value else 1])
-            else:
-                line += [action.option_strings[0], str(value)]
-    return line
-
-
 def make_run_dir(p, args):
-    """A new folder <out>/<env>__<algo>__<memory>__s<seed>__<unix time>, never an existing one."""
+    """<out>/<env>__<algo>__<memory>__s<seed>__<unix time>, new, with config.json: the settings and versions."""
     out, stamp = Path(args.out), int(time.time())
     try:
-        if out.is_symlink() and not out.exists():
-            p.error(f"--out {out} is a dangling symlink")
-        if out.exists() and not out.is_dir():
-            p.error(f"--out {out} exists and is not a directory")
         out.mkdir(parents=True, exist_ok=True)
-        while (out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}").exists():
+        while (run_dir := out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}").exists():
             stamp += 1
-        run_dir = out / f"{args.env}__{ALGO}__{args.memory}__s{args.seed}__{stamp}"
         run_dir.mkdir()
     except OSError as error:
-        p.error(f"--out {out} is not writable ({error.strerror or error})")
-    write_atomically(run_dir / "config.json", run_config(args))
+        p.error(f"--out {out}: cannot make a run folder there ({error.strerror or error})")
+    versions = {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
+                "mujoco": importlib.metadata.version("mujoco"), "python": sys.version.split()[0]}
+    write_atomically(run_dir / "config.json", json.dumps(dict(vars(args), algo=ALGO, versions=versions),
+                                                         indent=2).encode())
     return run_dir
 
 
-def run_config(args):
-    """config.json: every setting, the library versions and the resolved command line."""
-    versions = {"torch": torch.__version__, "numpy": np.__version__, "gymnasium": gymnasium.__version__,
-                "mujoco": importlib.metadata.version("mujoco"), "python": sys.version.split()[0]}
-    return json.dumps(dict(vars(args), algo=ALGO, versions=versions), indent=2).encode()
-
-
 class Stop(Exception):
-    """A signal or a failed write: the run ends with one line and exit code 128 + the signal, or 1."""
+    """Stop(message, exit code): a signal (128 + its number) or a failed write (1) ends the run in one line."""
 
-    def __init__(self, message, exit_code):
-        super().__init__(message)
-        self.exit_code = exit_code
+
+def say(text, stream=None):
+    """print, flushed. A closed pipe (`| head`) or terminal must not stop a run: its lines go to /dev/null then."""
+    stream = stream or sys.stdout
+    try:
+        print(text, file=stream, flush=True)
+    except OSError:  # EPIPE, or EIO after a hang-up
+        os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
 
 
 def write_atomically(path, data):
     """A temporary file beside `path`, renamed over it: a kill or a full disk leaves the old file or the new."""
-    temp = path.with_name(f".{path.name}.tmp")
+    temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(temp, "wb") as file:
-            file.write(data)
+            file.write(data) if isinstance(data, bytes) else torch.save(data, file)  # bytes or a torch object
             file.flush()
-            os.fsync(file.fileno())
+            os.fsync(file.fileno())  # on disk before the rename, so a power loss leaves the old file or the new
         os.replace(temp, path)
-    except BaseException as error:
+    except OSError as error:
+        reason = "no space left on the device" if error.errno in (errno.ENOSPC, errno.EDQUOT) else error.strerror
+        raise Stop(f"error: {reason} writing {path}", 1) from None
+    finally:  # after a signal or a failed write no half-written file stays
         with contextlib.suppress(OSError):
             temp.unlink()
-        if isinstance(error, OSError):
-            reason = "no space left on the device" if error.errno in (errno.ENOSPC, errno.EDQUOT) else error.strerror
-            raise Stop(f"error: {reason} writing {path}", 1) from None
-        raise
-
-
-def torch_bytes(obj):
-    buffer = io.BytesIO()
-    torch.save(obj, buffer)
-    return buffer.getbuffer()
 
 
 class Run:
-    """A training run: its folder, counters, progress rows, clocks and the stop a signal asks for. `state`
-    holds what a checkpoint saves besides them: agent, optimizers, buffer, rng (numpy) and the envs."""
+    """A run's folder, counters, rows, clocks and the stop a signal asks for; `state`: the rest a checkpoint holds."""
 
     def __init__(self, p, args, checkpoint, state, **counts):
         self.p, self.args, self.checkpoint, self.state, self.counts = p, args, checkpoint, state, counts
-        self.rows, self.done, self.saved, self.signum = [], 0, 0, None
+        self.rows, self.done, self.saved, self.signum, self.testing, self.lock = [], 0, 0, None, False, None
 
     def __enter__(self):
-        self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
+        self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in SIGNALS
+                         if signal.getsignal(signum) is not signal.SIG_IGN}  # nohup's SIGHUP stays ignored
         try:
-            if self.checkpoint is None:
-                self.dir = make_run_dir(self.p, self.args)
+            self.dir = make_run_dir(self.p, self.args) if self.checkpoint is None else Path(self.args.resume)
+            try:  # held while this process trains the folder; the OS lets go when the process dies
+                self.lock = open(self.dir / ".lock", "a+")
+                fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                self.p.error(f"{self.dir} is being trained by process {(self.dir / '.lock').read_text()}")
+            except OSError as error:  # a filesystem without locks (NFS nolock, Lustre without flock)
+                say(f"warning: {self.dir} is not locked ({error.strerror})", sys.stderr)
             else:
-                self.dir = Path(self.args.resume)
+                self.lock.truncate(0)
+                print(os.getpid(), file=self.lock, end="", flush=True)
+            if self.checkpoint is not None:
                 self.restore(self.checkpoint)
         except BaseException as error:  # __exit__ is not called for __enter__: its one line, its handlers
             self.__exit__(type(error), error, None)
@@ -689,25 +643,25 @@ class Run:
     def __exit__(self, kind, error, traceback):
         for signum, handler in self.handlers.items():
             signal.signal(signum, handler)
+        if self.lock:  # lets go of the folder
+            self.lock.close()
         if isinstance(error, Stop):  # one line: the reason, how far the run got and how to go on
-            print(f"{error}; {self.hint()}", file=sys.stderr, flush=True)
-            raise SystemExit(error.exit_code) from None
+            where = f"stopped after {self.done} of {self.args.iterations} iterations"
+            if self.saved and (self.dir / "checkpoint.pt").is_file():
+                where += (f"; last checkpoint after {self.saved}; resume with: python "
+                          f"{shlex.quote(os.path.relpath(__file__))} --resume {shlex.quote(str(self.dir))}")
+            else:
+                where += f"; no checkpoint (one every {self.args.checkpoint_every} iterations): start it again"
+            say(f"{error.args[0]}; {where}", sys.stderr)
+            raise SystemExit(error.args[1]) from None
 
     def on_signal(self, signum, frame):
         """While training, the first signal asks for a stop after the iteration, with a checkpoint of it."""
-        if self.signum is not None or self.done >= self.args.iterations:
+        if self.signum is not None or self.testing:
             raise Stop(f"interrupted by {signal.Signals(signum).name}", 128 + signum)
         self.signum = signum
-        print(f"{signal.Signals(signum).name}: stopping after this iteration, with a checkpoint "
-              "(a second signal stops at once)", file=sys.stderr, flush=True)
-
-    def hint(self):
-        where = f"stopped after {self.done} of {self.args.iterations} iterations; "
-        if not self.saved:
-            return where + f"no checkpoint written (one every {self.args.checkpoint_every} iterations): " \
-                "start the run again"
-        return where + (f"last checkpoint after {self.saved}; resume with: "
-                        f"python {ALGO}.py --resume {shlex.quote(str(self.dir))}")
+        say(f"{signal.Signals(signum).name}: stopping after this iteration, with a checkpoint "
+            "(a second signal stops at once)", sys.stderr)
 
     def new_row(self, iteration, losses):
         """The iteration's progress row. A non-finite loss or weight ends the run here, before it evaluates."""
@@ -718,12 +672,10 @@ class Run:
         row.update(self.counts, **losses)
         row["inference_window_max"] = max(map(buffer.num_inference_transitions, range(len(buffer.tasks))))
         bad = [key for key, value in losses.items() if not math.isfinite(value)]
-        if not bad and not all(torch.isfinite(p).all() for p in self.state["agent"].parameters()):
-            bad = ["network weight"]
-        if bad:  # the row is logged, but no checkpoint of the diverged state
-            self.rows.append(row)
-            write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
-            sys.exit(f"error: non-finite {bad[0]} at iteration {iteration}; stopping (run folder {self.dir} kept)")
+        if bad or not all(torch.isfinite(p).all() for p in self.state["agent"].parameters()):
+            write_atomically(self.dir / "progress.csv", progress_bytes(self.rows + [row]))  # no checkpoint of it
+            sys.exit(f"error: non-finite {(bad or ['network weight'])[0]} at iteration {iteration}; stopping "
+                     f"(run folder {self.dir} kept)")
         return row
 
     def log(self, row):
@@ -734,18 +686,18 @@ class Run:
         last_eval = [f"{r[f'eval_return_ep{e + 1}']:.1f}" for r in self.rows if "eval_return_ep1" in r
                      for e in range(self.args.eval_episodes)][-self.args.eval_episodes:]
         elapsed, left = max(row["wall_time_s"], 1e-9), self.args.iterations - self.done
-        print(f"iter {self.done}/{self.args.iterations} | env steps {row['env_steps']} | "
-              f"{row['env_steps'] / elapsed:.0f} steps/s | eval return/ep {' '.join(last_eval) or '-'} | "
-              f"ETA {elapsed / self.done * left / 60:.1f} min", flush=True)
-        stopping = self.signum  # read once: a signal from here on stops the run after the next iteration
-        if self.done % self.args.checkpoint_every == 0 or self.done == self.args.iterations or stopping:
+        say(f"iter {self.done}/{self.args.iterations} | env steps {row['env_steps']} | "
+            f"{row['env_steps'] / elapsed:.0f} steps/s | eval return/ep {' '.join(last_eval) or '-'} | "
+            f"ETA {elapsed / self.done * left / 60:.1f} min")
+        if self.done % self.args.checkpoint_every == 0 or self.done == self.args.iterations or self.signum:
             self.save()
-        if stopping:
-            raise Stop(f"interrupted by {signal.Signals(stopping).name}", 128 + stopping)
+        if self.signum:  # also a signal that came while the checkpoint was written: the run stops with it
+            if self.saved < self.done:
+                self.save()
+            raise Stop(f"interrupted by {signal.Signals(self.signum).name}", 128 + self.signum)
 
     def save(self):
-        """checkpoint.pt: everything the rest of the run depends on. Evaluation keeps no state between calls
-        (each builds its envs and generator from the run seed), so it needs none here."""
+        """checkpoint.pt: all the rest of the run depends on (evaluation keeps no state: each builds its own)."""
         agent, optimizers, buffer, rng, envs = map(self.state.get, ("agent", "optimizers", "buffer", "rng", "envs"))
         state = {"algo": ALGO, "command_line": self.args.command_line, "config": vars(self.args),
                  "model": agent.state_dict(), "loop": dict(self.counts, iteration=self.done, rows=self.rows),
@@ -754,13 +706,23 @@ class Run:
                  "rng": {"numpy": rng.bit_generator.state, "torch": torch.get_rng_state(),
                          "cuda": torch.cuda.get_rng_state_all() if self.args.device == "cuda" else [],
                          "envs": [env.rng_state() for env in envs]}}
-        write_atomically(self.dir / "checkpoint.pt", torch_bytes(state))
+        try:
+            write_atomically(self.dir / "checkpoint.pt", state)
+        except Stop as error:  # the last checkpoint is only a safety net for the final test, which needs less room
+            if self.done < self.args.iterations or self.signum:
+                raise
+            say(f"{error.args[0]}; going on to the final test without it", sys.stderr)
+            return
         self.saved = self.done  # only once it is on disk: a signal while writing names the one before
 
     def restore(self, checkpoint):
         """--resume: the training state and counters of checkpoint.pt, progress.csv cut back to its rows."""
         agent, optimizers, buffer, rng, envs = map(self.state.get, ("agent", "optimizers", "buffer", "rng", "envs"))
         try:
+            loop = checkpoint["loop"]
+            iteration = loop["iteration"]
+            if not (isinstance(iteration, int) and len(loop["rows"]) == iteration <= self.args.iterations):
+                raise ValueError(f"its loop counters do not fit {self.args.iterations} iterations")
             agent.load_state_dict(checkpoint["model"])
             for name, optimizer in optimizers.items():
                 optimizer.load_state_dict(checkpoint["optimizers"][name])
@@ -771,33 +733,34 @@ class Run:
                 torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
             for env, env_state in zip(envs, checkpoint["rng"]["envs"], strict=True):
                 env.set_rng_state(env_state)
-            self.rows, self.done = checkpoint["loop"]["rows"], checkpoint["loop"]["iteration"]
-            self.counts.update({key: checkpoint["loop"][key] for key in self.counts})
-        except (KeyError, TypeError, ValueError, RuntimeError) as error:
+            self.rows, self.done = loop["rows"], loop["iteration"]
+            self.counts.update({key: loop[key] for key in self.counts})
+        except (KeyError, TypeError, ValueError, RuntimeError) as error:  # hand-edited or from other code
+            reason = str(error).partition("\n")[0]
             self.p.error(f"--resume: {self.dir / 'checkpoint.pt'} does not fit the run built from its config "
-                         f"({type(error).__name__})")
+                         f"({type(error).__name__}: {reason})")
         self.saved = self.done
-        write_atomically(self.dir / "config.json", run_config(self.args))
+        (self.dir / "adaptation.npz").unlink(missing_ok=True)  # a final test without model.pt is redone
         write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
-        print(f"resumed {self.dir} after iteration {self.done} of {self.args.iterations}", flush=True)
+        say(f"resumed {self.dir} after iteration {self.done} of {self.args.iterations}")
 
     def finish(self):
         """The final test, then model.pt (after adaptation.npz: a model.pt means the run is complete)."""
+        self.testing = True  # a signal now stops the run at once; the last checkpoint holds its trained agent
+        if self.signum:
+            raise Stop(f"interrupted by {signal.Signals(self.signum).name}", 128 + self.signum)
         final_test(self.state["agent"], self.args, self.dir / "adaptation.npz", self.state["buffer"])
         model = {"algo": ALGO, "command_line": self.args.command_line, "model": self.state["agent"].state_dict()}
-        write_atomically(self.dir / "model.pt", torch_bytes(model))  # what --eval-only reads
-        print(f"run folder: {self.dir}")
+        write_atomically(self.dir / "model.pt", model)  # what --eval-only reads
+        say(f"run folder: {self.dir}")
         return self.dir
 
 
 def progress_bytes(rows):
-    """progress.csv: one row per iteration; the columns are the rows' keys in order (evaluation columns from
-    the first evaluated row), so a new loss is one line in an update function."""
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=list(dict.fromkeys(key for row in rows for key in row)))
-    writer.writeheader()
-    writer.writerows(rows)
-    return text.getvalue().encode()
+    """progress.csv: a row per iteration; its columns, the rows' keys in order (eval columns from the first)."""
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    lines = [columns] + [[str(row.get(column, "")) for column in columns] for row in rows]
+    return "".join(",".join(line) + "\r\n" for line in lines).encode()
 
 
 def mean_losses(losses):
@@ -817,40 +780,34 @@ def evaluation_columns(result, env, episodes):
 
 
 def final_test(agent, args, path, buffer=None):
-    """The final adaptation test (20 test tasks x --final-runs runs x --eval-episodes; with the buffer also
-    the representation shift's latents), saved compressed."""
+    """The final adaptation test (20 test tasks x --final-runs x --eval-episodes; the shift's latents), compressed."""
     result = evaluate(agent, args, "test", args.final_runs, buffer)
-    npz = io.BytesIO()
-    np.savez_compressed(npz, **result)
-    write_atomically(path, npz.getbuffer())
-    for key in ("returns", "success", "speed_error", "final_distance"):
-        if key in result:
-            print(f"final adaptation, {key} per episode:", " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
-    print(f"wrote {path}")
+    np.savez_compressed(npz := io.BytesIO(), **result)
+    write_atomically(path, npz.getvalue())
+    for key in [key for key in ("returns", "success", "speed_error", "final_distance") if key in result]:
+        say(f"final adaptation, {key} per episode: " + " ".join(f"{x:.3f}" for x in result[key].mean((0, 1))))
+    say(f"wrote {path}")
     return result
 
 
 def eval_only(p, args, checkpoint):
-    """--eval-only PATH: the final test of a saved agent, beside PATH or, with --out DIR, as a run folder in DIR
-    (the recorded config and a copy of the training's progress.csv) that analyze.py reads."""
+    """--eval-only PATH: a saved agent's final test as a new run folder in --out (by default the run's)."""
     source, env = Path(args.eval_only), make_env(args.env)
     agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], args).to(args.device)
     try:
         agent.load_state_dict(checkpoint["model"])
     except (TypeError, ValueError, RuntimeError) as error:  # weights that do not fit the recorded config
         p.error(f"--eval-only: {source} does not match the network built from its config ({type(error).__name__})")
-    path = source.parent / f"adaptation_eval_{time.time_ns()}.npz"
-    if args.out is None and not os.access(source.parent, os.W_OK):  # before the test, which takes minutes
-        p.error(f"--eval-only: cannot write beside {source}; --out DIR writes a run folder there")
-    if args.out is not None:
-        if not (source.parent / "progress.csv").is_file():
-            p.error(f"--eval-only --out: no progress.csv beside {source} (a run folder for analyze.py needs it)")
-        path = make_run_dir(p, args) / "adaptation.npz"
-        write_atomically(path.parent / "progress.csv", (source.parent / "progress.csv").read_bytes())
+    if not (source.parent / "progress.csv").is_file():
+        p.error(f"--eval-only: no progress.csv beside {source} (a run folder for analyze.py needs it)")
+    # A checkpoint of a stopped run trained fewer iterations than its config says (model.pt: all of them).
+    args.trained_iterations = checkpoint["loop"]["iteration"] if "loop" in checkpoint else args.iterations
+    run_dir = make_run_dir(p, args)
     try:
-        return final_test(agent, args, path)
+        write_atomically(run_dir / "progress.csv", (source.parent / "progress.csv").read_bytes())
+        return final_test(agent, args, run_dir / "adaptation.npz")
     except (Stop, KeyboardInterrupt) as error:
-        sys.exit(f"{error or 'interrupted by SIGINT'}; the final test was not written")
+        sys.exit(f"{error.args[0] if error.args else 'interrupted by SIGINT'}; no final test in {run_dir}")
 
 
 if __name__ == "__main__":

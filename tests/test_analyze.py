@@ -165,7 +165,7 @@ def test_eval_curves_carry_the_ants_final_distance_where_it_was_logged(tmp_path)
     assert "final_distance" not in older["curve"] and older["curve"]["returns"].shape == (3, 5)
     out = tmp_path / "figures"
     out.mkdir()
-    analyze.plot_training_curves(analyze.group_runs([logged, older]), out / "curves.png")  # one run lacks the row
+    analyze.plot_by_env(analyze.group_runs([logged, older]), out / "curves.png", training=True)  # one run lacks the row
     assert (out / "curves.png").stat().st_size > 0
 
 
@@ -466,7 +466,7 @@ def test_adaptation_shades_varibads_trained_horizon(tmp_path, monkeypatch, train
     make_run(tmp_path, "cheetah", "pearl", "long", 0, success=0.5, returns=[1] * 5)
     figures = []
     monkeypatch.setattr(analyze, "save", lambda fig, path: figures.append(fig))
-    analyze.plot_adaptation(analyze.group_runs(analyze.load_runs(tmp_path)[0]), tmp_path / "adaptation.png")
+    analyze.plot_by_env(analyze.group_runs(analyze.load_runs(tmp_path)[0]), tmp_path / "adaptation.png", training=False)
     labels = {patch.get_label() for ax in figures[0].axes for patch in ax.patches}
     assert ("VariBAD's trained horizon (2 episodes)" in labels) == shaded
 
@@ -562,7 +562,7 @@ def test_plan_resumes_a_cell_whose_run_has_a_checkpoint(tmp_path, capsys):
     assert analyze.main(["plan", "--env", "point", "--algo", "pearl", "--memory", "long", "short", "--seeds", "0-1",
                          "--results", str(results), "--out", str(runs)]) == 0
     assert capsys.readouterr().out.splitlines() == [
-        f"python pearl.py --resume {unfinished} --threads 1",
+        f"python pearl.py --resume {unfinished}",
         f"python pearl.py --env point --memory long --seed 1 --threads 1 --out {runs}",
         f"python pearl.py --env point --memory short --seed 1 --threads 1 --out {runs}"]
 
@@ -676,14 +676,13 @@ def test_exact_p_over_sign_flips_and_splits():
     assert analyze.exact_p([4, 5, 6], [1, 2, 3], paired=False) == pytest.approx(2 / 20)  # C(6, 3) splits
 
 
-def test_decision_p_is_below_five_percent_exactly_when_the_interval_decides():
+def test_t_tests_p_is_below_five_percent_exactly_when_the_interval_decides():
     a, b = [0.50, 0.52, 0.55, 0.49], [0.40, 0.45, 0.41, 0.44]
     for paired in (True, False):
-        difference, low, high = analyze.difference_interval(a, b, paired)
-        zero, equivalence = analyze.decision_p(a, b, paired, margin=0.1)
+        difference, low, high, zero, equivalence = analyze.t_test(a, b, paired, margin=0.1)
         assert (zero < 0.05) == (low > 0 or high < 0)
         for margin in (0.1, 0.2, 0.3):
-            _, equivalence = analyze.decision_p(a, b, paired, margin=margin)
+            *_, equivalence = analyze.t_test(a, b, paired, margin=margin)
             assert (equivalence < 0.05) == (-margin <= low and high <= margin), (paired, margin)
 
 
@@ -976,3 +975,21 @@ def test_a_truncated_progress_csv_is_skipped_with_its_reason(tmp_path, capsys):
     assert [run["folder"] for run in runs] == [whole]
     reasons = dict(skipped)
     assert "partial row" in reasons[cut] and "partial row" in reasons[fields], reasons
+
+
+def test_a_partial_retest_is_skipped_and_plan_does_not_count_it(tmp_path, capsys):
+    """A retest of a stopped run's checkpoint records the iterations its agent trained: not a finished run."""
+    results = tmp_path / "results"
+    make_run(results, "point", "pearl", "long", 0, 0.5, [1] * 5, iterations=150, trained_iterations=40)
+    runs, skipped = analyze.load_runs(results)
+    assert not runs and "a partial retest: its agent trained 40 of 150 iterations" in skipped[0][1]
+    assert analyze.main(["plan", "--env", "point", "--algo", "pearl", "--memory", "long", "--seeds", "0",
+                         "--results", str(results), "--out", str(tmp_path / "runs")]) == 0
+    assert capsys.readouterr().out.startswith("python pearl.py --env point --memory long --seed 0 ")
+
+
+def test_a_retest_with_the_settings_of_its_run_is_not_another_seed(tmp_path):
+    make_run(tmp_path, "point", "pearl", "long", 0, 0.5, [1] * 5)
+    make_run(tmp_path, "point", "pearl", "long", 0, 0.5, [1] * 5, eval_only="runs/x/model.pt")
+    groups = analyze.group_runs(analyze.load_runs(tmp_path)[0])
+    assert sorted(key[3] for key in groups) == ["", "retest"] and all(len(g) == 1 for g in groups.values())

@@ -6,7 +6,9 @@ checkpointed, and signals and failed writes end with one line.
 """
 
 import csv
+import fcntl
 import inspect
+import json
 import os
 import signal
 import subprocess
@@ -105,7 +107,7 @@ def test_resume_takes_only_threads_and_device(algo, tmp_path, capsys):
     run_dir = algo.main(argv(algo, tmp_path, 2))
     for extra, fragment in [(["--seed", "3"], "--seed would be ignored"), (["--lr", "0.1", "--env", "ant"], "--lr, --env"),
                             (["--iterations", "4"], "--iterations would be ignored"), ([], "is finished"),
-                            (["--eval-only", str(run_dir / "model.pt")], "exclude each other")]:
+                            (["--eval-only", str(run_dir / "model.pt")], "--eval-only would be ignored")]:
         with pytest.raises(SystemExit) as stop:
             algo.main(["--resume", str(run_dir), *extra])
         err = capsys.readouterr().err
@@ -117,11 +119,12 @@ def test_resume_takes_only_threads_and_device(algo, tmp_path, capsys):
     assert stop.value.code == 2 and "not a readable checkpoint" in capsys.readouterr().err
     with pytest.raises(SystemExit) as stop:
         algo.main(["--resume", str(tmp_path / "nowhere")])
-    assert stop.value.code == 2 and "does not exist" in capsys.readouterr().err
+    assert stop.value.code == 2 and "No such file or directory" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("algo, signum, code", [(pearl, signal.SIGINT, 130), (varibad, signal.SIGTERM, 143)],
-                         ids=["pearl-ctrl-c", "varibad-sigterm"])
+@pytest.mark.parametrize("algo, signum, code", [(pearl, signal.SIGINT, 130), (varibad, signal.SIGTERM, 143),
+                                               (pearl, signal.SIGHUP, 129)],
+                         ids=["pearl-ctrl-c", "varibad-sigterm", "pearl-closed-terminal"])
 def test_a_signal_ends_the_run_after_its_iteration_and_it_resumes_to_the_same_numbers(algo, signum, code, tmp_path):
     """The signal is noted; the run ends after the iteration it is in, with a checkpoint of that iteration, and
     one line naming the resume command: nothing is redone, and the resumed run equals the run left alone."""
@@ -149,7 +152,7 @@ def test_a_second_signal_stops_at_once(tmp_path):
     assert process.stderr.readline().startswith("SIGTERM: stopping after this iteration")
     process.send_signal(signal.SIGINT)
     err = process.communicate(timeout=120)[1]
-    assert process.returncode == 130 and "no checkpoint written (one every 100 iterations): start the run again" in err
+    assert process.returncode == 130 and "no checkpoint (one every 100 iterations): start it again" in err
     assert len(read_progress(run_dir)) == 1 and not (run_dir / "checkpoint.pt").exists()
 
 
@@ -160,7 +163,7 @@ def test_a_full_disk_leaves_the_last_checkpoint_usable(algo, tmp_path, capsys):
     run_dir = algo.main(argv(algo, tmp_path / "full", 2))
     (run_dir / "adaptation.npz").unlink()
     (run_dir / "model.pt").unlink()
-    (run_dir / ".adaptation.npz.tmp").symlink_to("/dev/full")
+    (run_dir / f".adaptation.npz.{os.getpid()}.tmp").symlink_to("/dev/full")
     with pytest.raises(SystemExit) as stop:
         algo.main(["--resume", str(run_dir)])
     err_lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
@@ -168,7 +171,7 @@ def test_a_full_disk_leaves_the_last_checkpoint_usable(algo, tmp_path, capsys):
     assert err_lines[0].startswith(f"error: no space left on the device writing {run_dir / 'adaptation.npz'}; ")
     assert "resume with" in err_lines[0]
     assert not (run_dir / "adaptation.npz").exists() and not (run_dir / "model.pt").exists()
-    assert not (run_dir / ".adaptation.npz.tmp").exists(), "the temporary file is removed"
+    assert not (run_dir / f".adaptation.npz.{os.getpid()}.tmp").exists(), "the temporary file is removed"
     assert algo.main(["--resume", str(run_dir)]) == run_dir  # the final test from the last checkpoint
     assert_same_run(algo.main(argv(algo, tmp_path / "straight", 2)), run_dir)
 
@@ -176,7 +179,7 @@ def test_a_full_disk_leaves_the_last_checkpoint_usable(algo, tmp_path, capsys):
 @ALGOS
 def test_a_divergent_run_stops_before_it_evaluates(algo, tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
-        algo.main(argv(algo, tmp_path, 2, "--lr", "1e30", "--eval-every", "1"))
+        algo.main(argv(algo, tmp_path, 2, "--lr", "1e6", "--eval-every", "1"))
     message = str(stop.value.code)
     assert message.startswith("error: non-finite ") and "at iteration 0; stopping" in message
     run_dir = next(tmp_path.iterdir())
@@ -232,5 +235,130 @@ def test_a_failed_start_restores_the_signal_handlers(algo, tmp_path, capsys):
     before = signal.getsignal(signal.SIGINT)
     with pytest.raises(SystemExit) as stop:
         algo.main(argv(algo, tmp_path / "a_file", 2))
-    assert stop.value.code == 2 and "is not a directory" in capsys.readouterr().err
+    assert stop.value.code == 2 and "cannot make a run folder there" in capsys.readouterr().err
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def stopped_run(out):
+    """A pearl run of 8 iterations stopped by SIGTERM after its first rows: a checkpoint, no final test."""
+    process = start(pearl, *argv(pearl, out, 8))
+    run_dir = wait_for_rows(process, out, 1)
+    process.send_signal(signal.SIGTERM)
+    process.communicate(timeout=120)
+    return run_dir, torch.load(run_dir / "checkpoint.pt", weights_only=True)
+
+
+def test_a_stopped_run_resumes_on_its_own_threads_alone_and_one_process_at_a_time(tmp_path, capsys):
+    run_dir, checkpoint = stopped_run(tmp_path)
+    with pytest.raises(SystemExit) as stop:  # other threads sum in another order: not the run left alone
+        pearl.main(["--resume", str(run_dir), "--threads", "2"])
+    assert stop.value.code == 2 and "the run trained on --threads 1 --device cpu" in capsys.readouterr().err
+    with open(run_dir / ".lock", "a+") as held:  # as a process still training the folder holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        held.truncate(0)
+        held.write("12345")
+        held.flush()
+        with pytest.raises(SystemExit) as stop:
+            pearl.main(["--resume", str(run_dir)])
+    assert stop.value.code == 2 and "is being trained by process 12345" in capsys.readouterr().err
+    assert pearl.main(["--resume", str(run_dir)]) == run_dir  # the lock goes with the process holding it
+
+
+def test_a_retest_of_a_stopped_run_records_the_iterations_it_trained(tmp_path):
+    run_dir, checkpoint = stopped_run(tmp_path / "runs")
+    pearl.main(["--eval-only", str(run_dir / "checkpoint.pt"), "--out", str(tmp_path / "retests")])
+    (retest,) = (tmp_path / "retests").iterdir()
+    config = json.loads((retest / "config.json").read_text())
+    assert config["iterations"] == 8 and config["trained_iterations"] == checkpoint["loop"]["iteration"] < 8
+
+
+def no_room_for(name, monkeypatch):
+    """Every write of the file `name` fails as on a full disk."""
+    write = pearl.write_atomically
+
+    def full(path, data):
+        if path.name == name:
+            raise pearl.Stop(f"error: no space left on the device writing {path}", 1)
+        write(path, data)
+    monkeypatch.setattr(pearl, "write_atomically", full)
+
+
+def test_a_full_disk_at_the_last_checkpoint_or_at_model_pt_loses_no_run(tmp_path, monkeypatch, capsys):
+    no_room_for("checkpoint.pt", monkeypatch)  # the final test needs less room than the last checkpoint
+    run_dir = pearl.main(argv(pearl, tmp_path / "a", 2, "--checkpoint-every", "100"))
+    assert (run_dir / "adaptation.npz").is_file() and (run_dir / "model.pt").is_file()
+    assert "going on to the final test without it" in capsys.readouterr().err
+    monkeypatch.undo()
+    no_room_for("model.pt", monkeypatch)
+    with pytest.raises(SystemExit) as stop:
+        pearl.main(argv(pearl, tmp_path / "b", 2))
+    assert stop.value.code == 1 and "resume with" in capsys.readouterr().err
+    monkeypatch.undo()
+    (run_dir,) = (tmp_path / "b").iterdir()
+    assert (run_dir / "adaptation.npz").is_file() and pearl.main(["--resume", str(run_dir)]) == run_dir
+    assert (run_dir / "model.pt").is_file()
+
+
+def test_a_closed_stdout_does_not_stop_the_run(tmp_path):
+    process = subprocess.Popen([sys.executable, str(ROOT / "pearl.py"), *argv(pearl, tmp_path, 3)], cwd=ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process.stdout.readline()  # as `| head -1` does
+    process.stdout.close()
+    err = process.stderr.read()
+    assert process.wait(timeout=300) == 0 and "Traceback" not in err, err
+    assert (next(tmp_path.iterdir()) / "model.pt").is_file()
+
+
+def test_a_checkpoint_that_does_not_fit_its_run_is_refused_in_one_line(tmp_path, capsys):
+    run_dir = pearl.main(argv(pearl, tmp_path, 2))
+    (run_dir / "model.pt").unlink()
+    good = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    inf_buffer = dict(good["buffer"])
+    key = next(k for k in inf_buffer if k.endswith("data/reward"))
+    inf_buffer[key] = torch.full_like(inf_buffer[key], float("inf"))
+    for edit, fragment in [({"loop": dict(good["loop"], iteration=999)}, "loop counters"),
+                           ({"loop": dict(good["loop"], iteration=-1)}, "loop counters"),
+                           ({"loop": {k: v for k, v in good["loop"].items() if k != "rows"}}, "KeyError"),
+                           ({"buffer": inf_buffer}, "non-finite")]:
+        torch.save(dict(good, **edit), run_dir / "checkpoint.pt")
+        with pytest.raises(SystemExit) as stop:
+            pearl.main(["--resume", str(run_dir)])
+        err_lines = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+        assert stop.value.code == 2 and len(err_lines) == 1 and "does not fit" in err_lines[0], err_lines
+        assert fragment in err_lines[0] and len(read_progress(run_dir)) == 2  # progress.csv untouched
+    (run_dir / "config.json").write_text("[]")  # a hand-edited config.json: the checkpoint holds the run
+    torch.save(good, run_dir / "checkpoint.pt")
+    assert pearl.main(["--resume", str(run_dir)]) == run_dir
+
+
+def test_a_signal_while_the_last_checkpoint_is_written_stops_with_that_checkpoint(tmp_path, monkeypatch, capsys):
+    write = pearl.write_atomically
+
+    def interrupted(path, data):
+        if path.name == "checkpoint.pt":
+            os.kill(os.getpid(), signal.SIGINT)  # arrives while the checkpoint is written
+        write(path, data)
+    monkeypatch.setattr(pearl, "write_atomically", interrupted)
+    with pytest.raises(SystemExit) as stop:
+        pearl.main(argv(pearl, tmp_path, 2, "--checkpoint-every", "100"))
+    err = capsys.readouterr().err
+    assert stop.value.code == 130 and "last checkpoint after 2; resume with" in err, err
+    (run_dir,) = tmp_path.iterdir()
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["loop"]["iteration"] == 2
+    assert not (run_dir / "adaptation.npz").exists()
+
+
+def test_a_closed_terminal_ends_the_run_checkpointed(tmp_path):
+    """After a hang-up the terminal answers writes with EIO: the run still stops after its iteration."""
+    import pty
+
+    master, terminal = pty.openpty()
+    process = subprocess.Popen([sys.executable, str(ROOT / "pearl.py"), *argv(pearl, tmp_path, 8)], cwd=ROOT,
+                               stdout=terminal, stderr=terminal)
+    os.close(terminal)
+    run_dir = wait_for_rows(process, tmp_path, 1)
+    os.close(master)  # the terminal is gone
+    process.send_signal(signal.SIGHUP)
+    assert process.wait(timeout=120) == 129
+    rows = len(read_progress(run_dir))
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["loop"]["iteration"] == rows < 8

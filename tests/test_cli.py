@@ -167,19 +167,19 @@ def test_sizes_of_one_file_are_bounded_too(algo, flag, limit, tmp_path, capsys):
 def test_bad_out_folders_are_rejected(algo, tmp_path, capsys):
     regular = tmp_path / "a_file"
     regular.write_text("not a folder")
-    expect_usage_error(algo, ["--out", str(regular)], capsys, "exists and is not a directory")
+    expect_usage_error(algo, ["--out", str(regular)], capsys, "cannot make a run folder there (File exists)")
     dangling = tmp_path / "dangling"
     dangling.symlink_to(tmp_path / "nowhere")
-    expect_usage_error(algo, ["--out", str(dangling)], capsys, "dangling symlink")
-    expect_usage_error(algo, ["--out", str(regular / "below")], capsys, "is not writable")
+    expect_usage_error(algo, ["--out", str(dangling)], capsys, "cannot make a run folder there (File exists)")
+    expect_usage_error(algo, ["--out", str(regular / "below")], capsys, "(Not a directory)")
     if os.geteuid() == 0:  # root writes through permission bits; /proc refuses new folders even to root
         unwritable = Path("/proc/meta-rl-runs")
     else:
         unwritable = tmp_path / "read_only"
         unwritable.mkdir(mode=0o555)
         unwritable = unwritable / "runs"
-    expect_usage_error(algo, ["--out", str(unwritable)], capsys, "is not writable")
-    expect_usage_error(algo, ["--out", str(tmp_path / ("x" * 256))], capsys, "is not writable (File name too long)")
+    expect_usage_error(algo, ["--out", str(unwritable)], capsys, "cannot make a run folder there")
+    expect_usage_error(algo, ["--out", str(tmp_path / ("x" * 256))], capsys, "cannot make a run folder there (File name too long)")
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["a_file", "dangling"] + (["read_only"] * (os.geteuid() != 0)))
 
 
@@ -188,7 +188,7 @@ def test_dangling_out_symlink_exits_from_the_command_line(tmp_path):
     (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
     result = subprocess.run([sys.executable, str(ROOT / "pearl.py"), "--out", str(tmp_path / "dangling")],
                             capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and "dangling symlink" in result.stderr and "Traceback" not in result.stderr
+    assert result.returncode == 2 and "cannot make a run folder there" in result.stderr and "Traceback" not in result.stderr
 
 
 @ALGOS
@@ -205,13 +205,13 @@ def test_eval_only_rejects_files_that_are_not_checkpoints(algo, checkpoints, tmp
     torch.save({"algo": algo.__name__, "model": {}}, no_record)
     for path, fragment in [(text, "not a readable checkpoint"), (truncated, "not a readable checkpoint"),
                            (code, "not a readable checkpoint"), (a_list, f"not a {algo.__name__}.py checkpoint"),
-                           (no_record, f"not a {algo.__name__}.py checkpoint"), (tmp_path, "is not a file"),
-                           (tmp_path / ("x" * 256), "is not usable (File name too long)")]:
+                           (no_record, f"not a {algo.__name__}.py checkpoint"), (tmp_path, ": Is a directory"),
+                           (tmp_path / ("x" * 256), ": File name too long")]:
         expect_usage_error(algo, ["--eval-only", str(path)], capsys, fragment)
     # The recorded command line is parsed like a typed one: an edited record fails as the typed flag would.
     for flag, value, fragment in [("--hidden", "32", "does not match the network"),
                                   ("--latent-dim", "5.0", "--latent-dim: must be an integer"),
-                                  ("--alpha", "0.0", "--alpha: must be a positive number"), ("--env", "moon", "--env"),
+                                  ("--alpha", "0.0", "--alpha: must be a number in (0, 1e6]"), ("--env", "moon", "--env"),
                                   ("--eval-episodes", "0", "--eval-episodes"), ("--seed", "-1", "--seed"),
                                   ("--meta-batch", "81", "80 train tasks")]:
         edited = torch.load(checkpoints[algo], weights_only=True)
@@ -232,7 +232,7 @@ def test_eval_only_names_the_training_flags_it_would_ignore(algo, checkpoints, c
 def test_eval_only_prints_the_file_it_wrote(algo, checkpoints, capsys):
     result = algo.main(["--eval-only", str(checkpoints[algo]), "--final-runs", "1", "--threads", "1"])
     written = [line.split(" ", 1)[1] for line in capsys.readouterr().out.splitlines() if line.startswith("wrote ")]
-    assert len(written) == 1 and Path(written[0]).parent == checkpoints[algo].parent
+    assert len(written) == 1 and Path(written[0]).parent.parent == checkpoints[algo].parent.parent  # a new run folder
     np.testing.assert_array_equal(np.load(written[0])["returns"], result["returns"])
 
 
@@ -251,7 +251,7 @@ def test_help_shows_defaults_and_the_per_env_table(algo, capsys):
     text = capsys.readouterr().out
     assert "(default: 0.005)" in text and "cheetah" in text and "training iterations (default: " in text
     assert "run seed (tune on >= 100; study seeds 0-9) (default: 0)" in " ".join(text.split())  # 0 is shown too
-    assert "torch CPU threads" in text and "(default: 1)" in text
+    assert "torch CPU threads (tests/benchmark.py busy) (default: 1)" in " ".join(text.split())
     assert "short-all" in text
     parser, _, _ = algo.parse_args([])  # every flag has a help string
     assert all(action.help for action in parser._actions), [a.dest for a in parser._actions if not a.help]

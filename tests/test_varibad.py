@@ -187,7 +187,7 @@ def test_eval_only_reproduces_stored_adaptation(tiny_runs):
 def test_eval_only_rejects_missing_and_mismatched_checkpoints(tiny_runs, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         varibad.main(["--eval-only", str(tmp_path / "nope.pt")])
-    assert exit_info.value.code == 2 and "does not exist" in capsys.readouterr().err
+    assert exit_info.value.code == 2 and "No such file or directory" in capsys.readouterr().err
 
     checkpoint = torch.load(tiny_runs["point"] / "model.pt", weights_only=False)
     line = checkpoint["command_line"]
