@@ -617,8 +617,8 @@ class Run:
         self.rows, self.done, self.saved, self.signum, self.testing, self.lock = [], 0, 0, None, False, None
 
     def __enter__(self):
-        self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in SIGNALS
-                         if signal.getsignal(signum) is not signal.SIG_IGN}  # nohup's SIGHUP stays ignored
+        kept = {signal.SIGHUP} if signal.getsignal(signal.SIGHUP) is signal.SIG_IGN else set()  # nohup's stays off
+        self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in set(SIGNALS) - kept}
         try:
             self.dir = make_run_dir(self.p, self.args) if self.checkpoint is None else Path(self.args.resume)
             try:  # held while this process trains the folder; the OS lets go when the process dies

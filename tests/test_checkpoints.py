@@ -64,9 +64,15 @@ def assert_same_run(a, b):
     assert_same_npz(a / "adaptation.npz", b / "adaptation.npz")
 
 
-def start(algo, *args):
+def default_signals():
+    """A test's run sees Ctrl-C and hang-ups even where the suite runs in the background or under nohup."""
+    for signum in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(signum, signal.SIG_DFL)
+
+
+def start(algo, *args, preexec_fn=default_signals):
     return subprocess.Popen([sys.executable, str(ROOT / f"{algo.__name__}.py"), *args], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, preexec_fn=preexec_fn)
 
 
 def wait_for_rows(process, out, n, timeout=300):
@@ -331,6 +337,18 @@ def test_a_checkpoint_that_does_not_fit_its_run_is_refused_in_one_line(tmp_path,
     assert pearl.main(["--resume", str(run_dir)]) == run_dir
 
 
+def test_under_nohup_a_hang_up_does_not_stop_the_run(tmp_path):
+    def nohup():
+        default_signals()
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    process = start(pearl, *argv(pearl, tmp_path, 40), preexec_fn=nohup)
+    wait_for_rows(process, tmp_path, 1)
+    process.send_signal(signal.SIGHUP)
+    run_dir = wait_for_rows(process, tmp_path, 3)  # still training
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=120) == 143 and len(read_progress(run_dir)) < 40
+
+
 def test_a_signal_while_the_last_checkpoint_is_written_stops_with_that_checkpoint(tmp_path, monkeypatch, capsys):
     write = pearl.write_atomically
 
@@ -354,7 +372,7 @@ def test_a_closed_terminal_ends_the_run_checkpointed(tmp_path):
 
     master, terminal = pty.openpty()
     process = subprocess.Popen([sys.executable, str(ROOT / "pearl.py"), *argv(pearl, tmp_path, 8)], cwd=ROOT,
-                               stdout=terminal, stderr=terminal)
+                               stdout=terminal, stderr=terminal, preexec_fn=default_signals)
     os.close(terminal)
     run_dir = wait_for_rows(process, tmp_path, 1)
     os.close(master)  # the terminal is gone
