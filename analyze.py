@@ -1011,8 +1011,8 @@ def dial_rows(groups):
             continue
         doublings = np.ptp([float(np.log2(k)) for seed_points in points.values() for k, *_ in seed_points])
         floored = any(np.isfinite(shift_measures(run["adaptation"])["floor"]) for key, runs in groups.items()
-                      if key[:2] == (env, algo) and not key[3] for run in runs
-                      if "shift_train_latents" in run["adaptation"])
+                      if key[:2] == (env, algo) and not key[3] and (is_dial(key[2]) or key[2] in PAPER_MEMORIES)
+                      for run in runs if run["seed"] in points and "shift_train_latents" in run["adaptation"])
         metric_margin = MARGINS["returns" if env == "cheetah" else "success"]
         measured = []  # (quantity, claim, {seed: value}, margin, test)
         for what, column, margin in (("adaptation", 1, metric_margin / doublings),
