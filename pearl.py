@@ -597,7 +597,10 @@ def write_atomically(path, data):
     temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(temp, "wb") as file:
-            file.write(data) if isinstance(data, bytes) else torch.save(data, file)  # bytes or a torch object
+            if isinstance(data, bytes):
+                file.write(data)
+            else:  # a torch object: a checkpoint or model.pt
+                torch.save(data, file)
             file.flush()
             os.fsync(file.fileno())  # on disk before the rename, so a power loss leaves the old file or the new
         os.replace(temp, path)
