@@ -431,15 +431,15 @@ def main(argv=None):
             run.counts["env_steps"] += collect(agent, envs, tasks, buffer, args.rollouts_per_task, args)
 
             # 2. Update: SAC on the stored beliefs, then the VAE (ELBO), then re-encode the stored beliefs
-            losses = mean_losses([sac_update(agent, optimizers, buffer, args, rng, target_entropy)
-                                  for _ in range(args.rl_updates_per_iter)])
-            losses.update(mean_losses([vae_update(agent, optimizers["vae"], buffer, args, rng)
-                                       for _ in range(args.vae_updates_per_iter)]))
+            sac_losses = [sac_update(agent, optimizers, buffer, args, rng, target_entropy)
+                          for _ in range(args.rl_updates_per_iter)]
+            vae_losses = [vae_update(agent, optimizers["vae"], buffer, args, rng)
+                          for _ in range(args.vae_updates_per_iter)]
             if not args.stale_beliefs and (iteration + 1) % args.refresh_every == 0:
                 refresh_beliefs(agent, buffer, args.device)
             run.counts["updates"] += args.rl_updates_per_iter
             run.counts["vae_updates"] += args.vae_updates_per_iter
-            row = run.new_row(iteration, losses)  # stops the run if a loss or a weight is not finite
+            row = run.new_row(iteration, sac_losses, vae_losses)  # mean losses; stops the run on a non-finite one
 
             # 3. Evaluate on the test tasks every --eval-every iterations and after the last
             if (iteration + 1) % args.eval_every == 0 or iteration == args.iterations - 1:
@@ -472,9 +472,8 @@ def check_args(p, args):
 # Everything below is the same in pearl.py and varibad.py (tests/test_checkpoints.py checks it) and is not
 # part of the algorithm: argument types, the recorded command line, run folders, files written whole,
 # checkpoints and resume, signals, the progress log, the final test and --eval-only.
-OWN_FLAGS = {"--resume": ("--threads", "--device"),  # what each mode takes besides the recorded command line
-             "--eval-only": ("--final-runs", "--threads", "--device", "--out", "--sample-test-actions",
-                             "--no-sample-test-actions")}
+EVAL_ONLY_FLAGS = ("--final-runs", "--threads", "--device", "--out", "--sample-test-actions",
+                   "--no-sample-test-actions")  # --resume takes none: the run goes on exactly as recorded
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C; kill or a job's time limit; a closed terminal
 
 
@@ -513,45 +512,42 @@ def resolve(p, argv):
     own few flags (argparse keeps the last). The run's command line: every flag with its resolved value."""
     argv = sys.argv[1:] if argv is None else list(argv)
     early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    for flag in ("--env", "--resume", "--eval-only"):
+    for flag in ("--env", "--resume", "--eval-only", "--out"):
         early.add_argument(flag)
-    first, checkpoint = early.parse_known_args(argv)[0], None
-    mode = "--resume" if first.resume else "--eval-only" if first.eval_only else None
-    if mode:
-        refused = [arg.split("=")[0] for arg in argv if arg.startswith("--") and arg.split("=")[0] not in
-                   (mode, *OWN_FLAGS[mode])]
-        if refused:
-            p.error(f"{mode} uses the recorded settings; {', '.join(refused)} would be ignored "
-                    f"(it takes only {', '.join(OWN_FLAGS[mode])})")
-        path = Path(first.resume) / "checkpoint.pt" if first.resume else Path(first.eval_only)
+    typed, checkpoint = early.parse_known_args(argv)[0], None
+    if mode := "--resume" if typed.resume else "--eval-only" if typed.eval_only else None:
+        own = (mode, *EVAL_ONLY_FLAGS) if typed.eval_only else (mode,)
+        if refused := [arg.split("=")[0] for arg in argv if arg.startswith("--") and arg.split("=")[0] not in own]:
+            p.error(f"{mode} uses the recorded settings; {', '.join(refused)} would be ignored (it takes "
+                    f"{', '.join(own[1:]) or 'no other flag'})")
+        path = Path(typed.resume) / "checkpoint.pt" if typed.resume else Path(typed.eval_only)
         try:  # weights_only: tensors and plain data only, so opening a file cannot run code
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as error:  # noqa: BLE001  (missing, a folder, truncated, not a torch file, ...)
             reason = error.strerror if isinstance(error, OSError) else \
                 f"not a readable checkpoint (torch.load failed: {type(error).__name__})"
             p.error(f"{mode}: {path}: {reason}"
-                    + (" (a run stopped before its first checkpoint starts again)" if first.resume else ""))
+                    + (" (a run stopped before its first checkpoint starts again)" if typed.resume else ""))
         if not (isinstance(checkpoint, dict) and checkpoint.get("algo") == ALGO and "model" in checkpoint
-                and isinstance(checkpoint.get("command_line"), list)
-                and isinstance(checkpoint.get("config", {}), dict)):
+                and isinstance(checkpoint.get("command_line"), list)):
             p.error(f"{mode}: {path} is not a {ALGO}.py checkpoint of this version (older ones: use their code)")
-        if mode == "--resume" and (path.parent / "model.pt").exists():
+        if typed.resume and (path.parent / "model.pt").exists():
             p.error(f"--resume: {path.parent} is finished (its final test and model.pt are written)")
-        typed_out = "--out" in [arg.split("=")[0] for arg in argv]
         argv = [str(arg) for arg in checkpoint["command_line"]] + argv
-        first = early.parse_known_args(argv)[0]
-    p.set_defaults(**ENV_DEFAULTS.get(first.env or p.get_default("env"), {}))
+    p.set_defaults(**ENV_DEFAULTS.get(early.parse_known_args(argv)[0].env or p.get_default("env"), {}))
     args = p.parse_args(argv)
     check_args(p, args)
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda requested but CUDA is not available")
-    if mode == "--eval-only" and not typed_out:
-        args.out = str(Path(args.eval_only).resolve().parent.parent)  # beside the tested run's folder
-    if mode == "--resume":  # other threads or another device sum in another order: not the run left alone
-        trained_on = [checkpoint["config"].get(key) for key in ("threads", "device")]
-        if trained_on != [args.threads, args.device]:
-            p.error(f"--resume: the run trained on --threads {trained_on[0]} --device {trained_on[1]}; "
-                    "other values would not give the numbers of the run left alone")
+    env = make_env(args.env)
+    with torch.device("meta"):  # the networks' size, allocating nothing
+        agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], args)
+    need = 24 * sum(weight.numel() for weight in agent.parameters())  # at an update's peak, 6 float32 a parameter:
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # weights, gradients, Adam's moments, temporaries
+    if need > have:
+        p.error(f"the networks need about {need / 2**30:.1f} GiB, more than this machine's {have / 2**30:.1f} GiB")
+    if typed.eval_only and typed.out is None:
+        args.out = str(path.resolve().parent.parent)  # beside the tested run's folder
     args.command_line = []  # a run is its command line
     for action in p._actions[1:]:  # after --help
         value = getattr(args, action.dest)
@@ -579,8 +575,8 @@ def make_run_dir(p, args):
     return run_dir
 
 
-class Stop(Exception):
-    """Stop(message, exit code): a signal (128 + its number) or a failed write (1) ends the run in one line."""
+class Stop(Exception):  # Stop(message, exit code): a signal (128 + its number) or a failed write (1), in one line
+    pass
 
 
 def say(text, stream=None):
@@ -627,13 +623,12 @@ class Run:
             try:  # held while this process trains the folder; the OS lets go when the process dies
                 self.lock = open(self.dir / ".lock", "a+")
                 fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                self.lock.truncate(0)
+                print(os.getpid(), file=self.lock, end="", flush=True)
             except BlockingIOError:
                 self.p.error(f"{self.dir} is being trained by process {(self.dir / '.lock').read_text()}")
             except OSError as error:  # a filesystem without locks (NFS nolock, Lustre without flock)
                 say(f"warning: {self.dir} is not locked ({error.strerror})", sys.stderr)
-            else:
-                self.lock.truncate(0)
-                print(os.getpid(), file=self.lock, end="", flush=True)
             if self.checkpoint is not None:
                 self.restore(self.checkpoint)
         except BaseException as error:  # __exit__ is not called for __enter__: its one line, its handlers
@@ -666,8 +661,10 @@ class Run:
         say(f"{signal.Signals(signum).name}: stopping after this iteration, with a checkpoint "
             "(a second signal stops at once)", sys.stderr)
 
-    def new_row(self, iteration, losses):
-        """The iteration's progress row. A non-finite loss or weight ends the run here, before it evaluates."""
+    def new_row(self, iteration, *step_losses):
+        """The iteration's progress row: each loss's mean over its steps. A non-finite loss or weight ends the run
+        here, before it evaluates."""
+        losses = {key: float(np.mean([step[key] for step in steps])) for steps in step_losses for key in steps[0]}
         buffer = self.state["buffer"]
         row = dict(iteration=iteration, env_steps=self.counts["env_steps"], updates=self.counts["updates"],
                    wall_time_s=round(time.time() - self.clocks[0], 2),
@@ -764,10 +761,6 @@ def progress_bytes(rows):
     columns = list(dict.fromkeys(key for row in rows for key in row))
     lines = [columns] + [[str(row.get(column, "")) for column in columns] for row in rows]
     return "".join(",".join(line) + "\r\n" for line in lines).encode()
-
-
-def mean_losses(losses):
-    return {key: float(np.mean([loss[key] for loss in losses])) for key in losses[0]}
 
 
 def test_generator(args, purpose, stream):

@@ -41,8 +41,7 @@ def run(code, script, arguments, out):
     process.send_signal(signal.SIGTERM)
     process.communicate()
     folder = next(out.iterdir())
-    subprocess.run([sys.executable, f"{script}.py", "--resume", str(folder), "--threads", "1"], cwd=code, check=True,
-                   capture_output=True)
+    subprocess.run([sys.executable, f"{script}.py", "--resume", str(folder)], cwd=code, check=True, capture_output=True)
     return folder
 
 

@@ -99,7 +99,7 @@ def test_a_run_killed_between_checkpoints_resumes_to_the_same_numbers(algo, tmp_
     assert checkpoint["loop"]["iteration"] == 3 and rows_at_kill in (5, 6), rows_at_kill
     assert not (run_dir / "adaptation.npz").exists() and not list(run_dir.glob(".*.tmp"))
 
-    resumed = algo.main(["--resume", str(run_dir), "--threads", "1"])
+    resumed = algo.main(["--resume", str(run_dir)])
     assert resumed == run_dir
     assert_same_run(straight, resumed)
     assert (run_dir / "model.pt").is_file()
@@ -109,9 +109,10 @@ def test_a_run_killed_between_checkpoints_resumes_to_the_same_numbers(algo, tmp_
 
 
 @ALGOS
-def test_resume_takes_only_threads_and_device(algo, tmp_path, capsys):
+def test_resume_takes_no_other_flag(algo, tmp_path, capsys):
     run_dir = algo.main(argv(algo, tmp_path, 2))
     for extra, fragment in [(["--seed", "3"], "--seed would be ignored"), (["--lr", "0.1", "--env", "ant"], "--lr, --env"),
+                            (["--threads", "2"], "--threads would be ignored (it takes no other flag)"),
                             (["--iterations", "4"], "--iterations would be ignored"), ([], "is finished"),
                             (["--eval-only", str(run_dir / "model.pt")], "--eval-only would be ignored")]:
         with pytest.raises(SystemExit) as stop:
@@ -146,7 +147,7 @@ def test_a_signal_ends_the_run_after_its_iteration_and_it_resumes_to_the_same_nu
     assert lines[1].startswith(f"interrupted by {name}; stopped after {rows} of 8 iterations; "), err
     assert f"last checkpoint after {rows}; resume with: python {algo.__name__}.py --resume {run_dir}" in lines[1]
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["loop"]["iteration"] == rows and 4 <= rows < 8
-    assert_same_run(straight, algo.main(["--resume", str(run_dir), "--threads", "1"]))
+    assert_same_run(straight, algo.main(["--resume", str(run_dir)]))
 
 
 def test_a_second_signal_stops_at_once(tmp_path):
@@ -254,11 +255,8 @@ def stopped_run(out):
     return run_dir, torch.load(run_dir / "checkpoint.pt", weights_only=True)
 
 
-def test_a_stopped_run_resumes_on_its_own_threads_alone_and_one_process_at_a_time(tmp_path, capsys):
+def test_a_stopped_run_resumes_in_one_process_at_a_time(tmp_path, capsys):
     run_dir, checkpoint = stopped_run(tmp_path)
-    with pytest.raises(SystemExit) as stop:  # other threads sum in another order: not the run left alone
-        pearl.main(["--resume", str(run_dir), "--threads", "2"])
-    assert stop.value.code == 2 and "the run trained on --threads 1 --device cpu" in capsys.readouterr().err
     with open(run_dir / ".lock", "a+") as held:  # as a process still training the folder holds it
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
         held.truncate(0)
