@@ -796,7 +796,7 @@ def label(low, high, claim, sign, margin):
     return "contradicted" if low > 0 or high < 0 else "inconclusive"
 
 
-def seeds_to_decide(a, b, paired, claim, sign, margin, most=100):
+def seeds_to_decide(a, b, paired, margin, most=100):
     """The seeds per cell at which POWER of SIMULATIONS studies (normal seeds with the observed means and sample stds;
     paired: of the differences) decide an inconclusive row, None beyond `most`; fixed draws: the same on every run."""
     a, b = np.asarray(a, float), np.asarray(b, float)
@@ -842,7 +842,7 @@ def comparison(runs_a, runs_b, paired, env, metric, episodes, claim):
     if max(np.mean(list(seed_values(runs, env, "success", episodes or ALL_EPISODES).values()))
            for runs in (runs_a, runs_b)) < SOLVED:
         return dict(row, label="not applicable (neither solves the task)")
-    return dict(row, label=verdict, decide=seeds_to_decide(a, b, paired, claim, sign, margin)
+    return dict(row, label=verdict, decide=seeds_to_decide(a, b, paired, margin)
                 if verdict == "inconclusive" else None)
 
 

@@ -739,9 +739,8 @@ def test_a_comparison_with_one_seed_says_too_few_seeds_instead_of_vanishing(tmp_
 
 def test_seeds_to_decide_grows_with_the_noise():
     a, b = [0.30, 0.50, 0.40], [0.25, 0.35, 0.45]
-    few = analyze.seeds_to_decide(a, b, paired=False, claim=">", sign=1, margin=0.1)
-    noisier = analyze.seeds_to_decide([0.1, 0.7, 0.4], [0.05, 0.55, 0.4], paired=False, claim=">", sign=1,
-                                      margin=0.1, most=1000)
+    few = analyze.seeds_to_decide(a, b, paired=False, margin=0.1)
+    noisier = analyze.seeds_to_decide([0.1, 0.7, 0.4], [0.05, 0.55, 0.4], paired=False, margin=0.1, most=1000)
     assert few is not None and noisier is not None and 3 < few < noisier
 
 
@@ -753,10 +752,10 @@ def test_seeds_to_decide_has_the_power_of_the_noncentral_t():
     d = np.array([0.05, 0.10, 0.02, 0.08, -0.01])
     exact = next(n for n in range(6, 100) if stats.nct.sf(stats.t.ppf(0.975, n - 1), n - 1,
                                                           d.mean() / (d.std(ddof=1) / np.sqrt(n))) >= 0.8)
-    simulated = analyze.seeds_to_decide(d, np.zeros(5), paired=True, claim=">", sign=1, margin=0.0)
+    simulated = analyze.seeds_to_decide(d, np.zeros(5), paired=True, margin=0.0)
     assert abs(simulated - exact) <= 1
-    assert analyze.seeds_to_decide([0.3, 0.31, 0.29], [0.3, 0.3, 0.3], paired=True, claim=">", sign=1,
-                                   margin=0.0, most=30) is None  # no effect and no margin: never decided
+    assert analyze.seeds_to_decide([0.3, 0.31, 0.29], [0.3, 0.3, 0.3], paired=True, margin=0.0,
+                                   most=30) is None  # no effect and no margin: never decided
 
 
 def test_plan_takes_a_flag_an_older_run_lacks_as_its_default(tmp_path, capsys):
