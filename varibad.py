@@ -508,8 +508,8 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 
 def resolve(p, argv):
-    """argv over the --env's defaults; --resume and --eval-only re-parse the recorded command line plus their
-    own few flags (argparse keeps the last). The run's command line: every flag with its resolved value."""
+    """argv over the --env's defaults; --resume re-parses the recorded command line, --eval-only that plus its own
+    few flags (argparse keeps the last). The run's command line: every flag with its resolved value."""
     argv = sys.argv[1:] if argv is None else list(argv)
     early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     for flag in ("--env", "--resume", "--eval-only", "--out"):
@@ -575,8 +575,8 @@ def make_run_dir(p, args):
     return run_dir
 
 
-class Stop(Exception):  # Stop(message, exit code): a signal (128 + its number) or a failed write (1), in one line
-    pass
+class Stop(Exception):
+    """Stop(message, exit code): a signal (128 + its number) or a failed write (1) ends the run in one line."""
 
 
 def say(text, stream=None):
