@@ -12,10 +12,10 @@ Read top to bottom: settings, networks, losses, collection, evaluation, `main`; 
 
 import argparse
 import math
-import sys
-import time
-from pathlib import Path
-import contextlib, errno, fcntl, importlib.metadata, io, json, os, shlex, signal  # noqa: E401  (the plumbing's)
+import contextlib, errno, fcntl, importlib.metadata, io, json, os, shlex, signal, sys, time  # noqa: E401
+from pathlib import Path  # (these two lines: the plumbing's)
+if __name__ == "__main__":  # a Ctrl-C while torch loads (seconds) ends quietly, not in a traceback
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # until the run's own handlers take over
 
 import gymnasium
 import numpy as np
@@ -799,6 +799,7 @@ def eval_only(p, args, checkpoint):
     # A checkpoint of a stopped run trained fewer iterations than its config says (model.pt: all of them).
     args.trained_iterations = checkpoint["loop"]["iteration"] if "loop" in checkpoint else args.iterations
     run_dir = make_run_dir(p, args)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # a Ctrl-C: the one line below
     try:
         write_atomically(run_dir / "progress.csv", (source.parent / "progress.csv").read_bytes())
         return final_test(agent, args, run_dir / "adaptation.npz")

@@ -163,6 +163,25 @@ def test_a_second_signal_stops_at_once(tmp_path):
     assert len(read_progress(run_dir)) == 1 and not (run_dir / "checkpoint.pt").exists()
 
 
+
+@ALGOS
+def test_a_ctrl_c_while_torch_imports_ends_quietly(algo, tmp_path):
+    """Importing torch takes seconds, before any handler of the run's: a Ctrl-C then ends the process as Ctrl-C
+    ends any program (exit 130), with no traceback and nothing written. sitecustomize makes it deterministic:
+    the process signals itself when it starts importing torch."""
+    (tmp_path / "sitecustomize.py").write_text(
+        "import os, signal, sys\n"
+        "class CtrlC:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'torch':\n"
+        "            os.kill(os.getpid(), signal.SIGINT)\n"
+        "sys.meta_path.insert(0, CtrlC())\n")
+    env = dict(os.environ, PYTHONPATH=str(tmp_path))
+    result = subprocess.run([sys.executable, f"{algo.__name__}.py", "--out", str(tmp_path / "runs")], cwd=ROOT,
+                            env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == -signal.SIGINT and result.stderr == "", result.stderr
+    assert not (tmp_path / "runs").exists()
+
 @ALGOS
 def test_a_full_disk_leaves_the_last_checkpoint_usable(algo, tmp_path, capsys):
     """/dev/full answers every write with ENOSPC: the final test's temporary file is pointed at it, in a run
