@@ -8,10 +8,13 @@
 
 The memory strategy acts only through the two window functions below: `inference_window` (what the
 inference network samples) and `rl_window` (what the RL batch samples; everything except in short-all).
-Each returns a sampling weight per stored trajectory of a task: a 0/1 mask (every mode here) draws
-uniformly over the transitions inside the window; other weights make a transition of trajectory i
-w_i / w_j times as likely as one of trajectory j (e.g. newer rounds more likely).
+Each sees a task's `History` (per stored trajectory: its round, iteration, length, return; the clocks) and
+returns a sampling weight per trajectory: a 0/1 mask (every mode here) draws uniformly over the transitions
+inside the window; other weights make a transition of trajectory i w_i / w_j times as likely as one of
+trajectory j (e.g. newer rounds more likely). `python buffers.py --report MODE` shows what a mode draws.
 """
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -33,7 +36,27 @@ def memory_rounds(memory):
     return int(k)
 
 
-def inference_window(memory, rounds, for_inference, current_round):
+class History(NamedTuple):
+    """What a window function sees of one task: an entry per stored trajectory, then the clocks."""
+    round: np.ndarray  # the task's collection round it came from (1, 2, ...: its start_collection calls)
+    iteration: np.ndarray  # the training iteration it was collected at (set_clock)
+    length: np.ndarray  # its transitions
+    episode_return: np.ndarray  # the sum of its rewards
+    for_inference: np.ndarray  # bool: the inference network may sample it (PEARL's RL-only episodes: False)
+    current_round: int  # the task's latest round
+    now: int  # the training iteration
+    iterations: int  # the run's iterations in all
+
+
+def check_memory(memory):
+    """What --memory and MultiTaskBuffer accept: a mode both windows answer for (ValueError otherwise)."""
+    one = History(np.ones(1, np.int64), np.zeros(1, np.int64), np.ones(1, np.int64), np.zeros(1), np.ones(1, bool),
+                  current_round=1, now=0, iterations=1)
+    inference_window(memory, one), rl_window(memory, one)
+    return memory
+
+
+def inference_window(memory, history):
     """The weight with which the inference network samples each stored trajectory of a task (here a 0/1
     mask: which trajectories it may sample).
 
@@ -42,22 +65,23 @@ def inference_window(memory, rounds, for_inference, current_round):
     latest collection round (PEARL clears a task's context buffer right before collecting for it), so
     the encoder sees only the task's most recent data, made by the policy of that round (a task is
     collected every few iterations, so that policy is a recent one, not always the current one);
-    last-K: the latest K rounds. `rounds` holds each trajectory's collection round.
+    last-K: the latest K rounds.
     """
-    kept = memory_rounds(memory)
+    # A mode of your own: an `if memory == "name": return weights` here (README, "Modify the sampler").
+    kept = memory_rounds(memory)  # long: None (all), short and short-all: 1, last-K: K; any other: ValueError
     if kept is None:
-        return for_inference
-    return for_inference & (rounds > current_round - kept)
+        return history.for_inference
+    return history.for_inference & (history.round > history.current_round - kept)
 
 
-def rl_window(memory, rounds, current_round):
+def rl_window(memory, history):
     """The weight with which the RL batch samples each stored trajectory of a task (here a 0/1 mask), or
     None for every stored transition alike. Long and short: None (PEARL's code never clears the RL buffer).
     Short-all, the paper's wording (section 3.3, "clearing the replay buffer at the start of each training
     iteration") read per task: only the task's latest collection round (clearing every task's data each
     iteration would leave the tasks not collected in it with nothing to sample)."""
     if memory == "short-all":
-        return rounds == current_round
+        return history.round == history.current_round
     return None
 
 
@@ -69,10 +93,12 @@ class TaskStorage:
         self.arrays = None  # key -> array [allocated, ...], created by the first trajectory
         self.num_added = 0  # transitions ever added; transition i lives in slot i % capacity
         self.round = 0  # current collection round, advanced by start_collection
-        # Trajectory metadata: start (absolute index), length, round, for_inference.
+        # Trajectory metadata: start (absolute index), length, round, iteration, return, for_inference.
         self.traj_start = np.zeros(16, np.int64)
         self.traj_length = np.zeros(16, np.int64)
         self.traj_round = np.zeros(16, np.int64)
+        self.traj_iteration = np.zeros(16, np.int64)
+        self.traj_return = np.zeros(16)
         self.traj_for_inference = np.zeros(16, bool)
         self.num_traj = 0
 
@@ -117,7 +143,7 @@ class TaskStorage:
             bigger[:allocated] = array
             self.arrays[key] = bigger
 
-    def add(self, traj, for_inference):
+    def add(self, traj, for_inference, iteration):
         traj, length = self.check_keys(traj)
         if self.arrays is None:
             first_size = min(self.capacity, max(1024, length))
@@ -131,11 +157,12 @@ class TaskStorage:
             else:  # the trajectory wraps around the end of the ring
                 self.arrays[key][(start + np.arange(length)) % allocated] = value
         if self.num_traj == len(self.traj_start):
-            for name in ("traj_start", "traj_length", "traj_round", "traj_for_inference"):
+            for name in self.METADATA:
                 setattr(self, name, np.resize(getattr(self, name), 2 * self.num_traj))
         i = self.num_traj
         self.traj_start[i], self.traj_length[i] = self.num_added, length
-        self.traj_round[i], self.traj_for_inference[i] = self.round, for_inference
+        self.traj_round[i], self.traj_iteration[i], self.traj_for_inference[i] = self.round, iteration, for_inference
+        self.traj_return[i] = np.sum(traj.get("reward", 0.0))
         self.num_traj += 1
         self.num_added += length
 
@@ -152,16 +179,36 @@ class TaskStorage:
         trajs = np.flatnonzero(self.fully_stored() & (weights > 0))
         return trajs, weights[trajs]
 
-    def window(self, memory):
-        """(indices, weights) of the trajectories in the inference window that are still fully stored."""
+    def history(self, clock):
+        """The window functions' view of this task (clock: the training iteration and the run's iterations)."""
         n = self.num_traj
-        return self.weighted(inference_window(memory, self.traj_round[:n], self.traj_for_inference[:n], self.round))
+        views = [getattr(self, name)[:n].view() for name in ("traj_round", "traj_iteration", "traj_length",
+                                                             "traj_return", "traj_for_inference")]
+        for view in views:  # read-only: a window's `w &= ...` on them would rewrite the buffer
+            view.flags.writeable = False
+        return History(*views, self.round, *clock)
 
-    def rl_trajectories(self, memory):
+    def window(self, memory, clock):
+        """(indices, weights) of the trajectories in the inference window that are still fully stored."""
+        return self.weighted(inference_window(memory, self.history(clock)))
+
+    def rl_trajectories(self, memory, clock):
         """(indices, weights) of the fully stored trajectories in the RL window, or None when it is all
         stored data alike."""
-        weights = rl_window(memory, self.traj_round[:self.num_traj], self.round)
+        weights = rl_window(memory, self.history(clock))
         return None if weights is None else self.weighted(weights)
+
+    def mean_age(self, window, now):
+        """The mean age (iterations since collection) of the transitions a window draws, as it weights them;
+        window None: every stored transition alike, partly evicted trajectories by the part still stored."""
+        if window is None:
+            start, length = self.traj_start[:self.num_traj], self.traj_length[:self.num_traj]
+            trajs = np.arange(self.num_traj)
+            mass = np.clip(start + length - (self.num_added - self.capacity), 0, length)
+        else:
+            trajs, weights = window
+            mass = weights * self.traj_length[trajs]
+        return np.sum(mass * (now - self.traj_iteration[trajs])) / np.sum(mass)
 
     def sample_from(self, trajs, weights, n, rng):
         """Absolute indices of n transitions of trajectories `trajs`, in collection order: uniform over their
@@ -190,7 +237,7 @@ class TaskStorage:
         slots = absolute_indices % self.allocated
         return {key: array.take(slots, axis=0) for key, array in self.arrays.items()}
 
-    METADATA = ("traj_start", "traj_length", "traj_round", "traj_for_inference")
+    METADATA = ("traj_start", "traj_length", "traj_round", "traj_iteration", "traj_return", "traj_for_inference")
 
     def state_dict(self, prefix):
         """Everything this task holds as flat numpy arrays (for a checkpoint): the counters, the trajectory
@@ -223,7 +270,7 @@ class MultiTaskBuffer:
     """Per-task replay storage; `capacity` is in transitions per task, FIFO."""
 
     def __init__(self, num_tasks, memory="long", capacity=100_000):
-        memory_rounds(memory)  # a ValueError for anything but a memory mode
+        check_memory(memory)  # a ValueError for anything but a memory mode
         for name, value in (("num_tasks", num_tasks), ("capacity", capacity)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise TypeError(f"{name} must be a positive integer, got {value!r}")
@@ -231,6 +278,11 @@ class MultiTaskBuffer:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         self.memory = memory
         self.tasks = [TaskStorage(int(capacity)) for _ in range(int(num_tasks))]
+        self.clock = (0, 1)  # the training iteration and the run's iterations, for the windows
+
+    def set_clock(self, iteration, iterations):
+        """The training clock: new trajectories are stamped with `iteration`; the windows see both."""
+        self.clock = (int(iteration), int(iterations))
 
     def storage(self, task, n=1, rng=None):
         if rng is not None and not isinstance(rng, np.random.Generator):
@@ -250,12 +302,12 @@ class MultiTaskBuffer:
     def add_trajectory(self, task, traj, for_inference=True):
         if not isinstance(for_inference, (bool, np.bool_)):  # "False" would count as True
             raise TypeError(f"for_inference must be a bool, got {for_inference!r}")
-        self.storage(task).add(traj, bool(for_inference))
+        self.storage(task).add(traj, bool(for_inference), self.clock[0])
 
     def sample_transitions(self, task, n, rng):
         """RL batch: n transitions uniformly over the RL window (long, short: ALL stored transitions)."""
         storage = self.storage(task, n, rng)
-        window = storage.rl_trajectories(self.memory)
+        window = storage.rl_trajectories(self.memory, self.clock)
         if storage.size == 0 or (window is not None and len(window[0]) == 0):
             raise ValueError(f"task {task}: no stored transitions in the {self.memory}-memory RL window")
         if window is None:  # every stored transition, including those of partly evicted trajectories
@@ -281,7 +333,7 @@ class MultiTaskBuffer:
         return storage.gather(storage.traj_start[chosen][:, None] + np.arange(length))
 
     def nonempty_window(self, task):
-        trajs, weights = self.storage(task).window(self.memory)
+        trajs, weights = self.storage(task).window(self.memory, self.clock)
         if len(trajs) == 0:
             raise ValueError(f"task {task}: the {self.memory}-memory inference window is empty "
                              "(no for_inference data since the last start_collection?)")
@@ -327,4 +379,66 @@ class MultiTaskBuffer:
 
     def num_inference_transitions(self, task):
         storage = self.storage(task)
-        return int(storage.traj_length[storage.window(self.memory)[0]].sum())
+        return int(storage.traj_length[storage.window(self.memory, self.clock)[0]].sum())
+
+    def mean_ages(self):
+        """The mean age, in iterations since collection, of the data each window draws, over the tasks holding
+        any (a meta-batch draws its tasks alike): what a memory mode does, visible in any run."""
+        ages, now = {"inference_age": [], "rl_age": []}, self.clock[0]
+        for storage in self.tasks:
+            if storage.num_traj:
+                window = storage.window(self.memory, self.clock)
+                if len(window[0]):
+                    ages["inference_age"].append(storage.mean_age(window, now))
+                ages["rl_age"].append(storage.mean_age(storage.rl_trajectories(self.memory, self.clock), now))
+        return {key: float(np.mean(values)) if values else float("nan") for key, values in ages.items()}
+
+
+def window_report(memory, now=127, iterations=128, every=16, horizon=60):
+    """What `memory` draws from one synthetic task at iteration `now`: a round every `every` iterations (80 train
+    tasks, 5 collected per iteration), each of two inference episodes and two RL-only ones, their returns rising
+    with training. Per round, the share of the draws of each window; then the mean ages next to long's and short's."""
+    modes, rounds = list(dict.fromkeys((memory, "long", "short"))), now // every + 1
+    buffers = {mode: MultiTaskBuffer(1, memory=mode) for mode in modes}
+    for k in range(rounds):
+        for buffer in buffers.values():
+            buffer.set_clock(k * every, iterations)
+            buffer.start_collection(0)
+            for i, for_inference in enumerate((True, True, False, False)):
+                reward = np.full(horizon, (k + 0.5 * i) / horizon)  # returns k, k + 0.5, k + 1, k + 1.5
+                buffer.add_trajectory(0, {"reward": reward, "obs": np.zeros((horizon, 1))}, for_inference)
+    for buffer in buffers.values():
+        buffer.set_clock(now, iterations)
+    storage, clock = buffers[memory].tasks[0], buffers[memory].clock
+    history = storage.history(clock)
+
+    def shares(window):  # of the draws, per round
+        trajs, weights = (np.arange(storage.num_traj), np.ones(storage.num_traj)) if window is None else window
+        mass = np.bincount(history.round[trajs], weights * history.length[trajs], minlength=rounds + 1)[1:]
+        return mass / mass.sum()
+
+    print(f"memory {memory}: one task, a round every {every} iterations, now iteration {clock[0]} of {clock[1]}")
+    print("round  collected at  age  returns (inference | RL-only)  inference draws  RL draws")
+    inference, rl = shares(storage.window(memory, clock)), shares(storage.rl_trajectories(memory, clock))
+    for k in range(rounds):
+        returns = history.episode_return[history.round == k + 1]
+        print(f"{k + 1:5d}  {k * every:12d}  {clock[0] - k * every:3d}  {returns[0]:7.1f} {returns[1]:4.1f} | "
+              f"{returns[2]:4.1f} {returns[3]:4.1f}  {inference[k]:15.1%}  {rl[k]:8.1%}")
+    for mode, buffer in buffers.items():
+        ages = buffer.mean_ages()
+        print(f"mean age, {mode:>9}: inference {ages['inference_age']:5.1f}, RL {ages['rl_age']:5.1f} iterations")
+
+
+if __name__ == "__main__":
+    import argparse
+    parser = argparse.ArgumentParser(description="What a memory mode's windows draw from a synthetic task.")
+    parser.add_argument("--report", metavar="MODE", required=True, help="a memory mode, e.g. short, long, last-3")
+    parser.add_argument("--now", type=int, default=127, help="the training iteration (of 128) at which the windows "
+                        "are read (default: 127, the last)")
+    args = parser.parse_args()
+    if not 0 <= args.now < 128:
+        parser.error(f"--now must be an iteration in 0-127, got {args.now}")
+    try:
+        window_report(check_memory(args.report), args.now)
+    except ValueError as error:
+        parser.error(str(error))

@@ -12,7 +12,7 @@ Read top to bottom: settings, networks, losses, collection, evaluation, `main`; 
 
 import argparse
 import math
-import contextlib, errno, fcntl, importlib.metadata, io, json, os, shlex, signal, sys, time  # noqa: E401
+import contextlib, errno, fcntl, importlib.metadata, io, json, os, shlex, signal, sys, textwrap, time  # noqa: E401
 from pathlib import Path  # (these two lines: the plumbing's)
 if __name__ == "__main__":  # a Ctrl-C while torch loads (seconds) ends quietly, not in a traceback
     signal.signal(signal.SIGINT, signal.SIG_DFL)  # until the run's own handlers take over
@@ -23,7 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from buffers import MEMORY_MODES, MultiTaskBuffer, memory_rounds
+from buffers import MEMORY_MODES, MultiTaskBuffer, check_memory
 from envs import ENV_NAMES, SHIFT_TASKS, derive_seed, make_env, make_shift_envs, make_test_envs
 
 ALGO = "varibad"
@@ -417,11 +417,11 @@ def main(argv=None):
     optimizers = make_optimizers(agent, args)
     buffer = MultiTaskBuffer(len(train_tasks), memory=args.memory, capacity=args.buffer_capacity)
     target_entropy = -float(act_dim)
-    say("config: " + " ".join(f"{key}={value}" for key, value in vars(args).items() if key != "command_line"))
 
     state = dict(agent=agent, optimizers=optimizers, buffer=buffer, rng=rng, envs=envs)  # what a checkpoint holds
     with Run(parser, args, checkpoint, state, env_steps=0, updates=0, vae_updates=0) as run:
         for iteration in range(run.done, args.iterations):
+            buffer.set_clock(iteration, args.iterations)  # the memory windows' clock (buffers.History)
             # 1. Collect (BOReL): at first random-action rollouts of every train task, then new ones for a few tasks
             if iteration == 0:
                 for first in range(0, len(train_tasks), len(envs)):
@@ -495,10 +495,9 @@ def positive_float(text):
 
 def memory_mode(text):
     try:
-        memory_rounds(text)
+        return check_memory(text)  # a mode buffers.py's window functions answer for
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
-    return text
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -616,6 +615,8 @@ class Run:
         self.rows, self.done, self.saved, self.signum, self.testing, self.lock = [], 0, 0, None, False, None
 
     def __enter__(self):
+        config = " ".join(f"{key}={value}" for key, value in vars(self.args).items() if key != "command_line")
+        say(textwrap.fill(config, 116, initial_indent="config: ", subsequent_indent="  ", break_long_words=False))
         kept = {signal.SIGHUP} if signal.getsignal(signal.SIGHUP) is signal.SIG_IGN else set()  # nohup's stays off
         self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in set(SIGNALS) - kept}
         try:
@@ -665,12 +666,14 @@ class Run:
         """The iteration's progress row: each loss's mean over its steps. A non-finite loss or weight ends the run
         here, before it evaluates."""
         losses = {key: float(np.mean([step[key] for step in steps])) for steps in step_losses for key in steps[0]}
+        self.loss_keys = list(losses)
         buffer = self.state["buffer"]
         row = dict(iteration=iteration, env_steps=self.counts["env_steps"], updates=self.counts["updates"],
                    wall_time_s=round(time.time() - self.clocks[0], 2),
                    cpu_time_s=round(time.process_time() - self.clocks[1], 2))
         row.update(self.counts, **losses)
         row["inference_window_max"] = max(map(buffer.num_inference_transitions, range(len(buffer.tasks))))
+        row.update(buffer.mean_ages())  # iterations since collection of the data each window draws
         bad = [key for key, value in losses.items() if not math.isfinite(value)]
         if bad or not all(torch.isfinite(p).all() for p in self.state["agent"].parameters()):
             write_atomically(self.dir / "progress.csv", progress_bytes(self.rows + [row]))  # no checkpoint of it
@@ -683,18 +686,29 @@ class Run:
         self.rows.append(row)
         self.done = row["iteration"] + 1
         write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
-        last_eval = [f"{r[f'eval_return_ep{e + 1}']:.1f}" for r in self.rows if "eval_return_ep1" in r
-                     for e in range(self.args.eval_episodes)][-self.args.eval_episodes:]
-        elapsed, left = max(row["wall_time_s"], 1e-9), self.args.iterations - self.done
-        say(f"iter {self.done}/{self.args.iterations} | env steps {row['env_steps']} | "
-            f"{row['env_steps'] / elapsed:.0f} steps/s | eval return/ep {' '.join(last_eval) or '-'} | "
-            f"ETA {elapsed / self.done * left / 60:.1f} min")
+        say(self.progress_line(row))
         if self.done % self.args.checkpoint_every == 0 or self.done == self.args.iterations or self.signum:
             self.save()
         if self.signum:  # also a signal that came while the checkpoint was written: the run stops with it
             if self.saved < self.done:
                 self.save()
             raise Stop(f"interrupted by {signal.Signals(self.signum).name}", 128 + self.signum)
+
+    def progress_line(self, row):
+        """The iteration, its speed and losses, the data's age, the latest evaluation's success, the ETA; the rates
+        over the last 10 iterations (a running average from the start would drift with the buffer's growth)."""
+        before = self.rows[-11] if len(self.rows) > 10 else dict(iteration=-1, updates=0, wall_time_s=0.0)
+        seconds = max(row["wall_time_s"] - before["wall_time_s"], 1e-9)
+        eta = seconds / (row["iteration"] - before["iteration"]) * (self.args.iterations - self.done) / 60
+        evals = [r for r in self.rows if "eval_success_ep1" in r]
+        success = " ".join(f"{evals[-1][f'eval_success_ep{e + 1}']:.2f}" for e in range(self.args.eval_episodes)) \
+            if evals else ""
+        return (f"iter {self.done}/{self.args.iterations} | env steps {row['env_steps']} | "
+                f"{(row['updates'] - before['updates']) / seconds:.0f} updates/s | "
+                + " ".join(f"{key} {row[key]:.3g}" for key in self.loss_keys)
+                + f" | data age {row['inference_age']:.1f} inference, {row['rl_age']:.1f} RL | "
+                + (f"success/episode {success} (eval of iter {evals[-1]['iteration'] + 1})" if evals else "no eval yet")
+                + f" | ETA {eta:.1f} min")
 
     def save(self):
         """checkpoint.pt: all the rest of the run depends on (evaluation keeps no state: each builds its own)."""

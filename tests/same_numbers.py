@@ -4,7 +4,8 @@
 
 Each copy runs every command below in its own folder (point: 12 iterations, stopped by SIGTERM after 6,
 which checkpoints, and resumed; cheetah and ant: 3 iterations). Every progress.csv column except the
-clocks, and every adaptation.npz array both runs wrote, must be equal; keys only one side wrote are listed.
+clocks, and every adaptation.npz array both runs wrote, must be equal; a column or key only one side wrote
+fails, except a progress.csv column only the new code writes (listed).
 Not a unit test: it needs two copies of the code and minutes of CPU."""
 import argparse
 import csv
@@ -56,8 +57,8 @@ def compare(old, new):
     for column in sorted(columns):
         if [r[column] for r in rows_a] != [r[column] for r in rows_b]:
             problems.append(f"progress.csv column {column} differs")
-    for column in sorted(set(rows_a[0]) ^ set(rows_b[0])):
-        problems.append(f"progress.csv column {column} only in {'old' if column in rows_a[0] else 'new'}")
+    for column in sorted(set(rows_a[0]) - set(rows_b[0])):
+        problems.append(f"progress.csv column {column} only in old")
     with np.load(old / "adaptation.npz") as a, np.load(new / "adaptation.npz") as b:
         for key in sorted(set(a.files) | set(b.files)):
             if key not in a.files or key not in b.files:
@@ -65,6 +66,10 @@ def compare(old, new):
             elif not np.array_equal(a[key], b[key], equal_nan=True):
                 problems.append(f"adaptation.npz {key} differs")
     return problems
+
+
+def read_header(run_dir):
+    return (run_dir / "progress.csv").read_text().splitlines()[0].split(",")
 
 
 def main():
@@ -86,7 +91,9 @@ def main():
             folders.append(run(code.resolve(), script, arguments, out.resolve()))
         problems = compare(*folders)
         failed |= bool(problems)
-        print(f"{env:8s} {script:8s} " + ("equal" if not problems else "; ".join(problems)), flush=True)
+        added = [c for c in read_header(folders[1]) if c not in read_header(folders[0])]  # new columns change no number
+        print(f"{env:8s} {script:8s} " + ("equal" if not problems else "; ".join(problems))
+              + (f" (columns only in new: {', '.join(added)})" if added else ""), flush=True)
     return 1 if failed else 0
 
 

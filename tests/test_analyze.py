@@ -234,6 +234,7 @@ def test_ablations_are_grouped_apart_and_named(tmp_path):
     assert (out / "behaviour_point_varibad_long_stale_beliefs=True.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_regeneration_is_byte_for_byte(tmp_path):
     """The committed figures/ are reproducible from results/: two processes (with different hash seeds)
     write identical files, and stale outputs of an earlier grouping are removed."""
@@ -252,6 +253,7 @@ def test_regeneration_is_byte_for_byte(tmp_path):
         assert (first / name).read_bytes() == (second / name).read_bytes(), name
 
 
+@pytest.mark.slow
 def test_analyze_never_imports_an_algorithm_file(tmp_path):
     """It reads run folders: the scripts' defaults (for naming groups and for plan) come from a child process,
     so neither pearl.py, varibad.py nor torch enters analyze.py's own process."""

@@ -492,9 +492,9 @@ def test_a_last_k_buffer_restores_from_its_state_and_refuses_another_k():
         MultiTaskBuffer(1, memory="last-2").load_state_dict(buf.state_dict())
 
 
-def newer_rounds_more_likely(memory, rounds, for_inference, current_round):
+def newer_rounds_more_likely(memory, history):
     """An assignment's window: every round of inference data, a round k rounds old weighted 0.5**k."""
-    return for_inference * 0.5 ** (current_round - rounds)
+    return history.for_inference * 0.5 ** (history.current_round - history.round)
 
 
 def test_a_weighted_window_samples_newer_rounds_more_often(monkeypatch):
@@ -518,10 +518,10 @@ def test_a_weighted_window_samples_newer_rounds_more_often(monkeypatch):
     np.testing.assert_allclose(np.bincount(trajectories, minlength=3) / 7_000, [1 / 7, 2 / 7, 4 / 7], atol=0.02)
 
 
-def newest_trajectories(memory, rounds, for_inference, current_round, budget=4):
+def newest_trajectories(memory, history, budget=4):
     """The README's budget assignment: the task's `budget` newest inference trajectories, whatever their rounds."""
-    age = np.cumsum(for_inference[::-1])[::-1]
-    return for_inference & (age <= budget)
+    age = np.cumsum(history.for_inference[::-1])[::-1]
+    return history.for_inference & (age <= budget)
 
 
 def test_a_budget_window_keeps_the_newest_trajectories_across_rounds(monkeypatch):
@@ -543,15 +543,15 @@ def test_a_budget_window_keeps_the_newest_trajectories_across_rounds(monkeypatch
 
 
 def test_an_added_mode_runs_and_checkpoints(monkeypatch):
-    """The README's recency assignment, applied as it says: memory_rounds accepts the name, inference_window
-    returns its weights; the buffer samples, and its state (a checkpoint's) restores under the same name."""
+    """The README's recency assignment, applied as it says: a branch of inference_window returns its weights, so
+    the name is a memory mode; the buffer samples, and its state (a checkpoint's) restores under the same name."""
     import buffers
-    known = buffers.memory_rounds
-    monkeypatch.setattr(buffers, "memory_rounds", lambda memory: None if memory == "recent" else known(memory))
+    with pytest.raises(ValueError, match="unknown memory mode 'recent'"):
+        buffers.check_memory("recent")
     window = buffers.inference_window
-    monkeypatch.setattr(buffers, "inference_window", lambda memory, rounds, for_inference, current: (
-        newer_rounds_more_likely(memory, rounds, for_inference, current) if memory == "recent"
-        else window(memory, rounds, for_inference, current)))
+    monkeypatch.setattr(buffers, "inference_window", lambda memory, history: (
+        newer_rounds_more_likely(memory, history) if memory == "recent" else window(memory, history)))
+    assert buffers.check_memory("recent") == "recent"
     buf = filled("recent")
     restored = MultiTaskBuffer(1, memory="recent")
     restored.load_state_dict(buf.state_dict())
@@ -563,7 +563,7 @@ def test_an_added_mode_runs_and_checkpoints(monkeypatch):
 
 def test_a_window_with_a_negative_weight_is_refused(monkeypatch):
     import buffers
-    monkeypatch.setattr(buffers, "inference_window", lambda memory, rounds, for_inference, current: rounds - 5.0)
+    monkeypatch.setattr(buffers, "inference_window", lambda memory, history: history.round - 5.0)
     buf = MultiTaskBuffer(1)
     buf.start_collection(0)
     Feeder(buf).add(0)
@@ -682,3 +682,91 @@ def test_for_inference_and_rng_must_be_what_they_say():
     for sample in (buf.sample_transitions, buf.sample_context, buf.sample_trajectories):
         with pytest.raises(TypeError, match="rng must be a numpy.random.Generator"):
             sample(0, 2, np.random.RandomState(0))
+
+
+def test_a_window_sees_each_trajectory_s_round_iteration_length_return_and_the_clock(monkeypatch):
+    """The History a window gets: one entry per stored trajectory (its round, the iteration set_clock stamped it
+    with, its length, the sum of its rewards, whether it is inference data), the task's round and the clock; a
+    checkpoint's state keeps all of it."""
+    import buffers
+    seen = []
+    window = buffers.inference_window
+    monkeypatch.setattr(buffers, "inference_window", lambda memory, history: seen.append(history) or
+                        window(memory, history))
+    buf = MultiTaskBuffer(2, memory="long")
+    for iteration, T in ((0, 10), (3, 20)):
+        buf.set_clock(iteration, 8)
+        buf.start_collection(1)
+        buf.add_trajectory(1, dict(make_traj(T), reward=np.full(T, 0.5)))
+        buf.add_trajectory(1, dict(make_traj(T), reward=np.ones(T)), for_inference=False)
+    buf.set_clock(5, 8)
+    buf.sample_context(1, 4, rng())
+    history = seen[-1]
+    np.testing.assert_array_equal(history.round, [1, 1, 2, 2])
+    np.testing.assert_array_equal(history.iteration, [0, 0, 3, 3])
+    np.testing.assert_array_equal(history.length, [10, 10, 20, 20])
+    np.testing.assert_array_equal(history.episode_return, [5, 10, 10, 20])
+    np.testing.assert_array_equal(history.for_inference, [True, False, True, False])
+    assert (history.current_round, history.now, history.iterations) == (2, 5, 8)
+    restored = MultiTaskBuffer(2, memory="long")
+    restored.load_state_dict(buf.state_dict())
+    restored.set_clock(5, 8)
+    restored.sample_context(1, 4, rng())
+    for field in ("round", "iteration", "length", "episode_return", "for_inference"):
+        np.testing.assert_array_equal(getattr(seen[-1], field), getattr(history, field))
+
+
+def test_the_mean_ages_show_what_each_memory_draws():
+    """Ages in iterations since collection, as the windows weight the data: one round at iteration 0 and one at 6
+    of 10 transitions each; at iteration 10 long draws both (age 7), short and short-all the latest (4), and the
+    RL batch of long and short all of it (7)."""
+    ages = {}
+    for memory in ("long", "short", "short-all"):
+        buf = MultiTaskBuffer(3, memory=memory)
+        for iteration in (0, 6):
+            buf.set_clock(iteration, 20)
+            buf.start_collection(0)
+            buf.add_trajectory(0, make_traj(10))
+        buf.set_clock(10, 20)
+        ages[memory] = buf.mean_ages()
+    assert ages["long"] == {"inference_age": 7.0, "rl_age": 7.0}
+    assert ages["short"] == {"inference_age": 4.0, "rl_age": 7.0}
+    assert ages["short-all"] == {"inference_age": 4.0, "rl_age": 4.0}
+
+
+def test_the_rl_age_counts_a_partly_evicted_trajectory_by_what_is_left_of_it():
+    buf = MultiTaskBuffer(1, memory="long", capacity=25)
+    for iteration in (0, 1, 2):
+        buf.set_clock(iteration, 5)
+        buf.add_trajectory(0, make_traj(10))
+    buf.set_clock(4, 5)  # 5 transitions of iteration 0 are left, 10 of iteration 1, 10 of iteration 2
+    assert buf.mean_ages()["rl_age"] == (5 * 4 + 10 * 3 + 10 * 2) / 25
+
+
+def test_the_window_report_shows_each_round_s_share_and_the_ages():
+    """`python buffers.py --report MODE`: one row per round; short draws its context from the last round only, long
+    from all 8 alike; the ages, 15 and 71 iterations, sit beside long's and short's. A bad mode: one line, exit 2."""
+    import subprocess
+    buffers_py = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "buffers.py")
+    out = subprocess.run([sys.executable, buffers_py, "--report", "short"], capture_output=True, text=True, check=True)
+    lines = out.stdout.splitlines()
+    rows = [line.split() for line in lines if line.split()[0].isdigit()]
+    assert [row[-2:] for row in rows] == [["0.0%", "12.5%"]] * 7 + [["100.0%", "12.5%"]]
+    assert lines[-2:] == ["mean age,     short: inference  15.0, RL  71.0 iterations",
+                          "mean age,      long: inference  71.0, RL  71.0 iterations"]
+    bad = subprocess.run([sys.executable, buffers_py, "--report", "newest-x"], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.splitlines()[-1].endswith("unknown memory mode 'newest-x'; expected "
+                                                                         "one of long, short, short-all or last-K (K >= 1)")
+
+
+def test_a_window_cannot_rewrite_the_buffer_through_its_history(monkeypatch):
+    import buffers
+
+    def in_place(memory, history):
+        weights = history.for_inference
+        weights &= history.round > 1  # the trap: this would clear the stored flags
+        return weights
+    monkeypatch.setattr(buffers, "inference_window", in_place)
+    buf = filled("long")
+    with pytest.raises(ValueError, match="read-only"):
+        buf.sample_context(0, 4, rng())

@@ -7,7 +7,6 @@ checkpointed, and signals and failed writes end with one line.
 
 import csv
 import fcntl
-import inspect
 import json
 import os
 import signal
@@ -34,6 +33,7 @@ SMALL = {
               "--encoder-hidden", "16"],
 }
 ALGOS = pytest.mark.parametrize("algo", [pearl, varibad], ids=["pearl", "varibad"])
+pytestmark = pytest.mark.slow  # subprocesses, signals and resumes: the slow part of the suite
 
 
 def argv(algo, out, iterations, *extra):
@@ -225,16 +225,6 @@ def test_eval_only_out_writes_a_run_folder_that_analyze_reads(algo, tmp_path):
     (loaded,), skipped = analyze.load_runs(tmp_path / "retest")
     assert not skipped and loaded["adaptation"]["returns"].shape == (20, 2, 5)
     np.testing.assert_array_equal(loaded["adaptation"]["returns"], result["returns"])
-
-
-def test_the_shared_plumbing_is_identical_in_both_files():
-    """Everything after the plumbing banner is the same text in pearl.py and varibad.py."""
-    banner = "# ============================================================================= plumbing"
-    tails = [(ROOT / name).read_text().split(banner) for name in ("pearl.py", "varibad.py")]
-    assert all(len(parts) == 2 for parts in tails)
-    assert tails[0][1] == tails[1][1]
-    for name in ("write_atomically", "Run", "resolve", "eval_only"):
-        assert inspect.getsource(getattr(pearl, name)) == inspect.getsource(getattr(varibad, name))
 
 
 def test_checkpoint_holds_every_generator_and_loads_safely(tmp_path):

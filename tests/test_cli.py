@@ -5,6 +5,7 @@ and without leaving a run folder behind (the checks run before the run folder is
 """
 
 import csv
+import inspect
 import os
 import pickle
 import subprocess
@@ -67,7 +68,7 @@ def test_eval_every_does_not_change_training(algo, tmp_path):
     assert len(rows_often) == len(rows_rarely) == 3
     assert all(row["eval_return_ep1"] for row in rows_often) and not rows_rarely[0]["eval_return_ep1"]
     training = [c for c in rows_often[0] if not c.startswith("eval_") and c not in ("wall_time_s", "cpu_time_s")]
-    assert {"q_loss", "actor_loss", "inference_window_max"} <= set(training)
+    assert {"q_loss", "actor_loss", "inference_window_max", "inference_age", "rl_age"} <= set(training)
     for row_often, row_rarely in zip(rows_often, rows_rarely):
         assert {c: row_often[c] for c in training} == {c: row_rarely[c] for c in training}
     assert rows_often[-1]["eval_return_ep1"] == rows_rarely[-1]["eval_return_ep1"]  # the last row evaluates in both
@@ -271,4 +272,16 @@ def test_help_shows_defaults_and_the_per_env_table(algo, capsys):
 def test_run_prints_its_resolved_config(algo, tmp_path, capsys):
     tiny_run(algo, tmp_path, "--iterations", "1")
     out = capsys.readouterr().out
-    assert out.startswith("config: env=point memory=") and " rl_updates_per_iter=3 " in out
+    assert out.startswith("config: env=point memory=") and " rl_updates_per_iter=3 " in " ".join(out.split())
+    config = out[:out.index("\niter 1/1")].splitlines()
+    assert 3 <= len(config) <= 12 and max(map(len, config)) <= 120, config  # grouped over a few lines
+
+
+def test_the_shared_plumbing_is_identical_in_both_files():
+    """Everything after the plumbing banner is the same text in pearl.py and varibad.py."""
+    banner = "# ============================================================================= plumbing"
+    tails = [(ROOT / name).read_text().split(banner) for name in ("pearl.py", "varibad.py")]
+    assert all(len(parts) == 2 for parts in tails)
+    assert tails[0][1] == tails[1][1]
+    for name in ("write_atomically", "Run", "resolve", "eval_only"):
+        assert inspect.getsource(getattr(pearl, name)) == inspect.getsource(getattr(varibad, name))
