@@ -250,9 +250,13 @@ class TaskStorage:
 
     def load_state_dict(self, state, prefix):
         self.num_added, self.round, self.num_traj, allocated = (int(x) for x in state[prefix + "counters"])
+        data = {key[len(prefix + "data/"):]: value for key, value in state.items() if key.startswith(prefix + "data/")}
+        if (min(self.num_added, self.round, self.num_traj, allocated) < 0 or allocated > self.capacity
+                or any(len(state[prefix + name]) != self.num_traj for name in self.METADATA)
+                or any(len(value) != min(self.num_added, allocated) for value in data.values())):
+            raise ValueError(f"{prefix[:-1]}: its counters, trajectory records and stored arrays do not agree")
         for name in self.METADATA:
             setattr(self, name, np.resize(state[prefix + name], max(16, self.num_traj)))
-        data = {key[len(prefix + "data/"):]: value for key, value in state.items() if key.startswith(prefix + "data/")}
         if not all(np.isfinite(value).all() for value in data.values()):
             raise ValueError("the stored transitions hold a non-finite number")
         self.arrays = None
@@ -373,6 +377,10 @@ class MultiTaskBuffer:
                              f"{saved!r} does not fit this buffer's {layout} and {self.memory!r}")
         for task, storage in enumerate(self.tasks):
             storage.load_state_dict(state, f"task{task}/")
+        stored = [storage.arrays for storage in self.tasks if storage.arrays]
+        kinds = {(key, array.shape[1:], array.dtype) for arrays in stored for key, array in arrays.items()}
+        if len(kinds) != len({key for key, _, _ in kinds}) or len({frozenset(arrays) for arrays in stored}) > 1:
+            raise ValueError("the tasks' stored arrays differ in their keys, shapes or dtypes")
 
     def num_transitions(self, task):
         return self.storage(task).size

@@ -539,12 +539,18 @@ def resolve(p, argv):
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("--device cuda requested but CUDA is not available")
     env = make_env(args.env)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     with torch.device("meta"):  # the networks' size, allocating nothing
-        agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], args)
-    need = 24 * sum(weight.numel() for weight in agent.parameters())  # at an update's peak, 6 float32 a parameter:
-    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # weights, gradients, Adam's moments, temporaries
-    if need > have:
-        p.error(f"the networks need about {need / 2**30:.1f} GiB, more than this machine's {have / 2**30:.1f} GiB")
+        agent = Agent(obs_dim, act_dim, args)
+    # At an update's peak 6 float32 a parameter (weights, gradients, Adam's moments, temporaries); full replay
+    # buffers: every train task's --buffer-capacity transitions of float32 s, a, r, s', done (and two beliefs).
+    networks = 24 * sum(weight.numel() for weight in agent.parameters())
+    buffers = 0 if typed.eval_only else \
+        4 * len(env.train_tasks) * args.buffer_capacity * (2 * obs_dim + act_dim + 3 + 4 * args.latent_dim)
+    have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if networks + buffers > have:
+        p.error(f"the networks ({networks / 2**30:.1f} GiB) and full replay buffers ({buffers / 2**30:.1f} GiB, "
+                f"--buffer-capacity) need more than this machine's {have / 2**30:.1f} GiB")
     if typed.eval_only and typed.out is None:
         args.out = str(path.resolve().parent.parent)  # beside the tested run's folder
     args.command_line = []  # a run is its command line

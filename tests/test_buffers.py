@@ -770,3 +770,25 @@ def test_a_window_cannot_rewrite_the_buffer_through_its_history(monkeypatch):
     buf = filled("long")
     with pytest.raises(ValueError, match="read-only"):
         buf.sample_context(0, 4, rng())
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda state: state.__setitem__("task0/data/obs", np.zeros((len(state["task0/data/obs"]), 4), np.float32)),
+     "differ in their keys, shapes or dtypes"),
+    (lambda state: state.__setitem__("task0/data/reward", state["task0/data/reward"][:-1]), "do not agree"),
+    (lambda state: state.__setitem__("task1/traj_round", state["task1/traj_round"][:-1]), "do not agree"),
+    (lambda state: state.__setitem__("task0/counters", np.array([-5, 1, 1, 1024])), "do not agree"),
+])
+def test_a_state_whose_arrays_do_not_agree_is_refused(edit, message):
+    """A hand-edited or corrupted checkpoint: a task storing other shapes than the rest, an array shorter than its
+    counters say, records that miss a trajectory, a negative counter; each a ValueError, no later traceback."""
+    buf = MultiTaskBuffer(2)
+    feeder = Feeder(buf)
+    for task in range(2):
+        buf.start_collection(task)
+        feeder.add(task, T=10)
+        feeder.add(task, T=10)
+    state = buf.state_dict()
+    edit(state)
+    with pytest.raises(ValueError, match=message):
+        MultiTaskBuffer(2).load_state_dict(state)
