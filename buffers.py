@@ -404,16 +404,16 @@ class MultiTaskBuffer:
 
 def window_report(memory, now=127, iterations=128, every=16, horizon=60):
     """What `memory` draws from one synthetic task at iteration `now`: a round every `every` iterations (80 train
-    tasks, 5 collected per iteration), each of two inference episodes and two RL-only ones, their returns rising
-    with training. Per round, the share of the draws of each window; then the mean ages next to long's and short's."""
+    tasks, 5 collected per iteration), each of two inference episodes and two RL-only ones, their returns best in
+    rounds 4 and 7 (not rising with training: a return-weighted mode reads apart from a recent one). Per round, the share of the draws of each window; then the mean ages next to long's and short's."""
     modes, rounds = list(dict.fromkeys((memory, "long", "short"))), now // every + 1
     buffers = {mode: MultiTaskBuffer(1, memory=mode) for mode in modes}
     for k in range(rounds):
         for buffer in buffers.values():
             buffer.set_clock(k * every, iterations)
             buffer.start_collection(0)
-            for i, for_inference in enumerate((True, True, False, False)):
-                reward = np.full(horizon, (k + 0.5 * i) / horizon)  # returns k, k + 0.5, k + 1, k + 1.5
+            for offset, for_inference in ((0.0, True), (0.5, True), (-1.0, False), (-0.5, False)):
+                reward = np.full(horizon, (5 * k % 8 + 1 + offset) / horizon)  # returns 0-8.5, by round
                 buffer.add_trajectory(0, {"reward": reward, "obs": np.zeros((horizon, 1))}, for_inference)
     for buffer in buffers.values():
         buffer.set_clock(now, iterations)

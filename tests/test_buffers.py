@@ -295,8 +295,8 @@ def test_geometric_growth_keeps_data():
 
 def test_bad_memory_mode_and_sizes():
     """Constructor: unknown memory mode or non-positive sizes raise ValueError saying so."""
-    with pytest.raises(ValueError, match="unknown memory mode 'medium'"):
-        MultiTaskBuffer(2, memory="medium")
+    with pytest.raises(ValueError, match="unknown memory mode 'no-such-mode'"):
+        MultiTaskBuffer(2, memory="no-such-mode")
     with pytest.raises(ValueError, match="must be a positive integer"):
         MultiTaskBuffer(0)
     with pytest.raises(ValueError, match="must be a positive integer"):
@@ -543,17 +543,18 @@ def test_a_budget_window_keeps_the_newest_trajectories_across_rounds(monkeypatch
 
 
 def test_an_added_mode_runs_and_checkpoints(monkeypatch):
-    """The README's recency assignment, applied as it says: a branch of inference_window returns its weights, so
-    the name is a memory mode; the buffer samples, and its state (a checkpoint's) restores under the same name."""
+    """The README's recency assignment, applied as it says (under a name no student's mode takes): a branch of
+    inference_window returns its weights, so the name is a memory mode; the buffer samples, and its state (a
+    checkpoint's) restores under the same name."""
     import buffers
-    with pytest.raises(ValueError, match="unknown memory mode 'recent'"):
-        buffers.check_memory("recent")
+    with pytest.raises(ValueError, match="unknown memory mode 'test-recency'"):
+        buffers.check_memory("test-recency")
     window = buffers.inference_window
     monkeypatch.setattr(buffers, "inference_window", lambda memory, history: (
-        newer_rounds_more_likely(memory, history) if memory == "recent" else window(memory, history)))
-    assert buffers.check_memory("recent") == "recent"
-    buf = filled("recent")
-    restored = MultiTaskBuffer(1, memory="recent")
+        newer_rounds_more_likely(memory, history) if memory == "test-recency" else window(memory, history)))
+    assert buffers.check_memory("test-recency") == "test-recency"
+    buf = filled("test-recency")
+    restored = MultiTaskBuffer(1, memory="test-recency")
     restored.load_state_dict(buf.state_dict())
     np.testing.assert_array_equal(restored.sample_context(0, 40, rng(2))["serial"],
                                   buf.sample_context(0, 40, rng(2))["serial"])
@@ -754,9 +755,9 @@ def test_the_window_report_shows_each_round_s_share_and_the_ages():
     assert [row[-2:] for row in rows] == [["0.0%", "12.5%"]] * 7 + [["100.0%", "12.5%"]]
     assert lines[-2:] == ["mean age,     short: inference  15.0, RL  71.0 iterations",
                           "mean age,      long: inference  71.0, RL  71.0 iterations"]
-    bad = subprocess.run([sys.executable, buffers_py, "--report", "newest-x"], capture_output=True, text=True)
-    assert bad.returncode == 2 and bad.stderr.splitlines()[-1].endswith("unknown memory mode 'newest-x'; expected "
-                                                                         "one of long, short, short-all or last-K (K >= 1)")
+    bad = subprocess.run([sys.executable, buffers_py, "--report", "no-such-mode"], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.splitlines()[-1].endswith("unknown memory mode 'no-such-mode'; "
+                                                                         "expected one of long, short, short-all or last-K (K >= 1)")
 
 
 def test_a_window_cannot_rewrite_the_buffer_through_its_history(monkeypatch):

@@ -146,7 +146,7 @@ def test_the_ant_tests_sample_actions_and_the_record_spells_out_either_choice(al
     (["--meta-batch", "81"], ["--meta-batch 81", "80 train tasks"]),
     (["--tasks-per-iter", "200"], ["--tasks-per-iter 200", "80 train tasks"]),
     (["--env", "moon"], ["--env"]),
-    (["--memory", "medium"], ["--memory"]),
+    (["--memory", "no-such-mode"], ["--memory"]),
     (["--gamma", "1.5"], ["gamma"]),
 ], ids=["seed", "seed-2^64", "threads-2^31", "threads-0", "batch-size", "batch-size-1e10", "hidden", "encoder-hidden",
         "latent-dim", "final-runs", "eval-episodes-0", "eval-episodes-1e9", "checkpoint-every", "capacity",

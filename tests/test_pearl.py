@@ -133,7 +133,7 @@ def test_same_seed_gives_identical_progress(tiny_runs, tmp_path):
 
 
 def test_bad_arguments_exit_with_usage_error(capsys):
-    for argv in (["--env", "moon"], ["--memory", "medium"], ["--iterations", "0"], ["--alpha", "-1"]):
+    for argv in (["--env", "moon"], ["--memory", "no-such-mode"], ["--iterations", "0"], ["--alpha", "-1"]):
         with pytest.raises(SystemExit) as exit_info:
             pearl.main(argv)
         assert exit_info.value.code == 2

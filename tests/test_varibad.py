@@ -214,7 +214,7 @@ def test_same_seed_gives_identical_progress(tiny_runs, tmp_path):
 
 
 def test_bad_arguments_exit_with_usage_error(capsys):
-    for argv in (["--env", "moon"], ["--memory", "medium"], ["--elbo-terms", "-1"], ["--alpha", "0"]):
+    for argv in (["--env", "moon"], ["--memory", "no-such-mode"], ["--elbo-terms", "-1"], ["--alpha", "0"]):
         with pytest.raises(SystemExit) as exit_info:
             varibad.main(argv)
         assert exit_info.value.code == 2
