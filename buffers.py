@@ -30,29 +30,42 @@ def memory_rounds(memory):
     if memory in ("short", "short-all"):
         return 1
     k = memory[len("last-"):] if isinstance(memory, str) and memory.startswith("last-") else ""
-    if not (k.isdigit() and k == str(int(k)) and int(k) >= 1):  # last-3, not last-0, last-03 or last-x
+    if not (k.isdecimal() and k == str(int(k)) and int(k) >= 1):  # last-3, not last-0, last-03 or last-x
         raise ValueError(f"unknown memory mode {memory!r}; expected one of {', '.join(MEMORY_MODES)} "
                          "or last-K (K >= 1)")
     return int(k)
 
 
 class History(NamedTuple):
-    """What a window function sees of one task: an entry per stored trajectory, then the clocks."""
+    """What a window function sees of one task: an entry per stored trajectory (read-only), then the clocks."""
     round: np.ndarray  # the task's collection round it came from (1, 2, ...: its start_collection calls)
-    iteration: np.ndarray  # the training iteration it was collected at (set_clock)
-    length: np.ndarray  # its transitions
+    collected_at: np.ndarray  # the training iteration it was collected at (set_clock)
+    length: np.ndarray  # its number of transitions
     episode_return: np.ndarray  # the sum of its rewards
     for_inference: np.ndarray  # bool: the inference network may sample it (PEARL's RL-only episodes: False)
     current_round: int  # the task's latest round
-    now: int  # the training iteration
-    iterations: int  # the run's iterations in all
+    now: int  # the training iteration, 0 to total_iterations - 1
+    total_iterations: int  # the run's
 
 
 def check_memory(memory):
-    """What --memory and MultiTaskBuffer accept: a mode both windows answer for (ValueError otherwise)."""
-    one = History(np.ones(1, np.int64), np.zeros(1, np.int64), np.ones(1, np.int64), np.zeros(1), np.ones(1, bool),
-                  current_round=1, now=0, iterations=1)
-    inference_window(memory, one), rl_window(memory, one)
+    """What --memory and MultiTaskBuffer accept: a mode whose windows give usable weights on a small history, at
+    the first iteration and the last (a ValueError otherwise, in one line, before any run folder exists)."""
+    for now in (0, 99):  # two rounds, each an inference and an RL-only trajectory; returns equal, then not
+        history = History(np.array([1, 1, 2, 2]), np.array([0, 0, now, now]), np.full(4, 10), np.array([0, 0, 0, 2.0]),
+                          np.array([True, False, True, False]), current_round=2, now=now, total_iterations=100)
+        try:
+            inference, rl = inference_window(memory, history), rl_window(memory, history)
+        except ValueError:
+            raise
+        except Exception as error:  # noqa: BLE001  (a student's window: a ZeroDivisionError, a TypeError, ...)
+            raise ValueError(f"memory mode {memory!r}: its window fails on a test history ({type(error).__name__}: "
+                             f"{error})") from None
+        inference, rl = np.asarray(inference, float), None if rl is None else np.asarray(rl, float)
+        usable = [w.shape == (4,) and np.isfinite(w).all() and (w >= 0).all() for w in (inference, rl) if w is not None]
+        if not all(usable) or inference[[1, 3]].any() or not inference.any() or (rl is not None and not rl[2:].any()):
+            raise ValueError(f"memory mode {memory!r}: its windows must give a finite weight >= 0 per trajectory, 0 "
+                             "to RL-only ones and some to inference data (the RL window: to the latest round)")
     return memory
 
 
@@ -182,8 +195,8 @@ class TaskStorage:
     def history(self, clock):
         """The window functions' view of this task (clock: the training iteration and the run's iterations)."""
         n = self.num_traj
-        views = [getattr(self, name)[:n].view() for name in ("traj_round", "traj_iteration", "traj_length",
-                                                             "traj_return", "traj_for_inference")]
+        views = [getattr(self, name)[:n] for name in ("traj_round", "traj_iteration", "traj_length", "traj_return",
+                                                      "traj_for_inference")]
         for view in views:  # read-only: a window's `w &= ...` on them would rewrite the buffer
             view.flags.writeable = False
         return History(*views, self.round, *clock)
@@ -251,8 +264,14 @@ class TaskStorage:
     def load_state_dict(self, state, prefix):
         self.num_added, self.round, self.num_traj, allocated = (int(x) for x in state[prefix + "counters"])
         data = {key[len(prefix + "data/"):]: value for key, value in state.items() if key.startswith(prefix + "data/")}
+        if any(prefix + name not in state for name in self.METADATA):
+            raise ValueError("the buffer state predates the trajectories' iterations and returns: resume the run with "
+                             "the code that wrote it")
+        start, length = state[prefix + "traj_start"], state[prefix + "traj_length"]
         if (min(self.num_added, self.round, self.num_traj, allocated) < 0 or allocated > self.capacity
+                or allocated < min(self.num_added, self.capacity) or bool(data) != (self.num_added > 0)
                 or any(len(state[prefix + name]) != self.num_traj for name in self.METADATA)
+                or (self.num_traj and start[-1] + length[-1] != self.num_added)
                 or any(len(value) != min(self.num_added, allocated) for value in data.values())):
             raise ValueError(f"{prefix[:-1]}: its counters, trajectory records and stored arrays do not agree")
         for name in self.METADATA:
@@ -274,7 +293,7 @@ class MultiTaskBuffer:
     """Per-task replay storage; `capacity` is in transitions per task, FIFO."""
 
     def __init__(self, num_tasks, memory="long", capacity=100_000):
-        check_memory(memory)  # a ValueError for anything but a memory mode
+        check_memory(memory)  # a ValueError for anything but a usable memory mode
         for name, value in (("num_tasks", num_tasks), ("capacity", capacity)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise TypeError(f"{name} must be a positive integer, got {value!r}")
@@ -282,7 +301,7 @@ class MultiTaskBuffer:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         self.memory = memory
         self.tasks = [TaskStorage(int(capacity)) for _ in range(int(num_tasks))]
-        self.clock = (0, 1)  # the training iteration and the run's iterations, for the windows
+        self.clock = (0, 1)  # the training iteration and the run's total, for the windows
 
     def set_clock(self, iteration, iterations):
         """The training clock: new trajectories are stamped with `iteration`; the windows see both."""
@@ -405,7 +424,8 @@ class MultiTaskBuffer:
 def window_report(memory, now=127, iterations=128, every=16, horizon=60):
     """What `memory` draws from one synthetic task at iteration `now`: a round every `every` iterations (80 train
     tasks, 5 collected per iteration), each of two inference episodes and two RL-only ones, their returns best in
-    rounds 4 and 7 (not rising with training: a return-weighted mode reads apart from a recent one). Per round, the share of the draws of each window; then the mean ages next to long's and short's."""
+    rounds 4 and 7 (not rising with training: a return-weighted mode reads apart from a recent one). Per
+    round, the share of the draws of each window; then the mean ages next to long's and short's."""
     modes, rounds = list(dict.fromkeys((memory, "long", "short"))), now // every + 1
     buffers = {mode: MultiTaskBuffer(1, memory=mode) for mode in modes}
     for k in range(rounds):

@@ -13,8 +13,8 @@ import collections
 import math
 import contextlib, errno, fcntl, importlib.metadata, io, json, os, shlex, signal, sys, textwrap, time  # noqa: E401
 from pathlib import Path  # (these two lines: the plumbing's)
-if __name__ == "__main__":  # a Ctrl-C while torch loads (seconds) ends quietly, not in a traceback
-    signal.signal(signal.SIGINT, signal.SIG_DFL)  # until the run's own handlers take over
+if __name__ == "__main__" and signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not if ignored
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # a Ctrl-C while torch loads ends quietly, not in a traceback
 
 import gymnasium
 import numpy as np
@@ -543,10 +543,11 @@ def resolve(p, argv):
     with torch.device("meta"):  # the networks' size, allocating nothing
         agent = Agent(obs_dim, act_dim, args)
     # At an update's peak 6 float32 a parameter (weights, gradients, Adam's moments, temporaries); full replay
-    # buffers: every train task's --buffer-capacity transitions of float32 s, a, r, s', done (and two beliefs).
+    # buffers: every train task's --buffer-capacity transitions of float32 s, a, s', done and PEARL's two rewards
+    # or VariBAD's reward and two beliefs (mean and log variance each).
     networks = 24 * sum(weight.numel() for weight in agent.parameters())
-    buffers = 0 if typed.eval_only else \
-        4 * len(env.train_tasks) * args.buffer_capacity * (2 * obs_dim + act_dim + 3 + 4 * args.latent_dim)
+    floats = 2 * obs_dim + act_dim + (2 + 4 * args.latent_dim if ALGO == "varibad" else 3)
+    buffers = 0 if typed.eval_only else 4 * len(env.train_tasks) * args.buffer_capacity * floats
     have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     if networks + buffers > have:
         p.error(f"the networks ({networks / 2**30:.1f} GiB) and full replay buffers ({buffers / 2**30:.1f} GiB, "
@@ -619,10 +620,12 @@ class Run:
     def __init__(self, p, args, checkpoint, state, **counts):
         self.p, self.args, self.checkpoint, self.state, self.counts = p, args, checkpoint, state, counts
         self.rows, self.done, self.saved, self.signum, self.testing, self.lock = [], 0, 0, None, False, None
+        self.loss_keys = []  # the progress line's, named by new_row
 
     def __enter__(self):
         config = " ".join(f"{key}={value}" for key, value in vars(self.args).items() if key != "command_line")
-        say(textwrap.fill(config, 116, initial_indent="config: ", subsequent_indent="  ", break_long_words=False))
+        say(textwrap.fill(config, 116, initial_indent="config: ", subsequent_indent="  ", break_long_words=False,
+                          break_on_hyphens=False))
         kept = {signal.SIGHUP} if signal.getsignal(signal.SIGHUP) is signal.SIG_IGN else set()  # nohup's stays off
         self.handlers = {signum: signal.signal(signum, self.on_signal) for signum in set(SIGNALS) - kept}
         try:
@@ -702,8 +705,9 @@ class Run:
 
     def progress_line(self, row):
         """The iteration, its speed and losses, the data's age, the latest evaluation's success, the ETA; the rates
-        over the last 10 iterations (a running average from the start would drift with the buffer's growth)."""
-        before = self.rows[-11] if len(self.rows) > 10 else dict(iteration=-1, updates=0, wall_time_s=0.0)
+        over about the last 10 iterations, whole evaluation periods (a running average would drift)."""
+        span = self.args.eval_every * -(-10 // self.args.eval_every)
+        before = self.rows[-span - 1] if len(self.rows) > span else dict(iteration=-1, updates=0, wall_time_s=0.0)
         seconds = max(row["wall_time_s"] - before["wall_time_s"], 1e-9)
         eta = seconds / (row["iteration"] - before["iteration"]) * (self.args.iterations - self.done) / 60
         evals = [r for r in self.rows if "eval_success_ep1" in r]

@@ -563,9 +563,10 @@ def test_an_added_mode_runs_and_checkpoints(monkeypatch):
 
 
 def test_a_window_with_a_negative_weight_is_refused(monkeypatch):
+    """Also when it gets past check_memory's small history: the buffer checks every window it draws from."""
     import buffers
-    monkeypatch.setattr(buffers, "inference_window", lambda memory, history: history.round - 5.0)
     buf = MultiTaskBuffer(1)
+    monkeypatch.setattr(buffers, "inference_window", lambda memory, history: history.round - 5.0)
     buf.start_collection(0)
     Feeder(buf).add(0)
     with pytest.raises(ValueError, match="one finite weight >= 0 per trajectory"):
@@ -704,16 +705,16 @@ def test_a_window_sees_each_trajectory_s_round_iteration_length_return_and_the_c
     buf.sample_context(1, 4, rng())
     history = seen[-1]
     np.testing.assert_array_equal(history.round, [1, 1, 2, 2])
-    np.testing.assert_array_equal(history.iteration, [0, 0, 3, 3])
+    np.testing.assert_array_equal(history.collected_at, [0, 0, 3, 3])
     np.testing.assert_array_equal(history.length, [10, 10, 20, 20])
     np.testing.assert_array_equal(history.episode_return, [5, 10, 10, 20])
     np.testing.assert_array_equal(history.for_inference, [True, False, True, False])
-    assert (history.current_round, history.now, history.iterations) == (2, 5, 8)
+    assert (history.current_round, history.now, history.total_iterations) == (2, 5, 8)
     restored = MultiTaskBuffer(2, memory="long")
     restored.load_state_dict(buf.state_dict())
     restored.set_clock(5, 8)
     restored.sample_context(1, 4, rng())
-    for field in ("round", "iteration", "length", "episode_return", "for_inference"):
+    for field in ("round", "collected_at", "length", "episode_return", "for_inference"):
         np.testing.assert_array_equal(getattr(seen[-1], field), getattr(history, field))
 
 
@@ -793,3 +794,28 @@ def test_a_state_whose_arrays_do_not_agree_is_refused(edit, message):
     edit(state)
     with pytest.raises(ValueError, match=message):
         MultiTaskBuffer(2).load_state_dict(state)
+
+
+@pytest.mark.filterwarnings("ignore:divide by zero:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
+@pytest.mark.parametrize("window, message", [
+    (lambda memory, history: history.for_inference * (history.now / (history.total_iterations - 100)),
+     "ZeroDivisionError"),
+    (lambda memory, history: np.ones(len(history.round)), "0 to RL-only ones"),
+    (lambda memory, history: history.for_inference & (history.round > 5), "some to inference data"),
+    (lambda memory, history: history.for_inference * np.exp(history.episode_return) / np.ptp(history.episode_return[:2]),
+     "a finite weight >= 0"),
+])
+def test_a_mode_whose_window_misbehaves_is_refused_in_one_line(monkeypatch, window, message):
+    """check_memory tries a new mode on a small history, at the first iteration and the last: a window that fails,
+    weights RL-only data, keeps nothing, or divides by a spread of 0 (equal returns) is a ValueError up front."""
+    import buffers
+    monkeypatch.setattr(buffers, "inference_window", window)
+    with pytest.raises(ValueError, match=message):
+        buffers.check_memory("mine")
+
+
+def test_an_older_buffer_state_is_refused_in_one_line():
+    state = filled("long").state_dict()
+    del state["task0/traj_iteration"], state["task0/traj_return"]
+    with pytest.raises(ValueError, match="resume the run with the code that wrote it"):
+        MultiTaskBuffer(1, memory="long").load_state_dict(state)

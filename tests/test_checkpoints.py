@@ -163,7 +163,6 @@ def test_a_second_signal_stops_at_once(tmp_path):
     assert len(read_progress(run_dir)) == 1 and not (run_dir / "checkpoint.pt").exists()
 
 
-
 @ALGOS
 def test_a_ctrl_c_while_torch_imports_ends_quietly(algo, tmp_path):
     """Importing torch takes seconds, before any handler of the run's: a Ctrl-C then ends the process as Ctrl-C
@@ -178,9 +177,10 @@ def test_a_ctrl_c_while_torch_imports_ends_quietly(algo, tmp_path):
         "sys.meta_path.insert(0, CtrlC())\n")
     env = dict(os.environ, PYTHONPATH=str(tmp_path))
     result = subprocess.run([sys.executable, f"{algo.__name__}.py", "--out", str(tmp_path / "runs")], cwd=ROOT,
-                            env=env, capture_output=True, text=True, timeout=120)
+                            env=env, capture_output=True, text=True, timeout=120, preexec_fn=default_signals)
     assert result.returncode == -signal.SIGINT and result.stderr == "", result.stderr
     assert not (tmp_path / "runs").exists()
+
 
 @ALGOS
 def test_a_full_disk_leaves_the_last_checkpoint_usable(algo, tmp_path, capsys):

@@ -170,9 +170,9 @@ def test_networks_and_buffers_larger_than_the_memory_fail_before_any_run_folder(
     machine's memory: here 1 GiB."""
     monkeypatch.setattr(algo.os, "sysconf", {"SC_PAGE_SIZE": 4096, "SC_PHYS_PAGES": 2**18}.get)
     expect_usage_error(algo, ["--hidden", "4096", "--hidden-layers", "4", "--out", str(tmp_path / "runs")], capsys,
-                       "the networks (", "GiB) and full replay buffers (0.9 GiB, --buffer-capacity) need more")
+                       "the networks (", "need more than this machine's 1.0 GiB")
     expect_usage_error(algo, ["--buffer-capacity", "1000000", "--out", str(tmp_path / "runs")], capsys,
-                       "and full replay buffers (8.", "GiB, --buffer-capacity) need more than this machine's 1.0 GiB")
+                       "the networks (0.0 GiB) and full replay buffers (", "GiB, --buffer-capacity) need more than")
     assert not (tmp_path / "runs").exists()
     assert algo.parse_args(["--out", str(tmp_path / "runs")])[1].hidden == 128  # the defaults fit
 

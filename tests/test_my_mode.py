@@ -26,13 +26,14 @@ def pytest_generate_tests(metafunc):
 
 def fed(mode, rounds, every=16, T=10, iterations=200):
     """A 2-task buffer; task 0 gets `rounds` rounds, one every `every` iterations, of 2 inference and 1 RL-only
-    episodes with returns that rise and fall; task 1 stays empty."""
+    episodes, the first round's returns all 0 (as early on a sparse task), then rising and falling; task 1 stays
+    empty."""
     buf = buffers.MultiTaskBuffer(2, memory=mode)
     for k in range(rounds):
         buf.set_clock(k * every, iterations)
         buf.start_collection(0)
         for i, for_inference in enumerate((True, True, False)):
-            reward = np.full(T, np.sin(k + i), np.float32)
+            reward = np.full(T, np.sin(k + i) if k else 0.0, np.float32)
             buf.add_trajectory(0, {"obs": np.full((T, 1), k, np.float32), "reward": reward}, for_inference)
     buf.set_clock(rounds * every - 1, iterations)
     return buf
