@@ -672,6 +672,7 @@ ALL_EPISODES, AFTER_THE_FIRST = (1, 2, 3, 4, 5), (2, 3, 4, 5)
 WINDOWS = ((1,), (2,), ALL_EPISODES, AFTER_THE_FIRST)  # the standard episode windows of the sensitivity column
 SOLVED = 0.1  # declared before looking: below this mean success over the row's episodes a cell fails the task
 POWER, SIMULATIONS = 0.8, 4000  # seeds to decide: the n at which 80% of simulated studies decide
+COURSE = dict(budget="course", iterations=100, rl_updates_per_iter=100)  # --budget course: the scripts' COURSE_BUDGET
 # The arms the findings compare besides the defaults: per algorithm, the config values in which their runs depart
 # from today's defaults (RESULTS.md, "Where we differ"); the CPU-hour study: the ant's settings before its budget grew.
 ARMS = {
@@ -681,8 +682,9 @@ ARMS = {
     "CPU-hour study": {"pearl": dict(iterations=300, sample_test_actions=False),
                        "varibad": dict(autotune=True, batch_size=32, iterations=280, refresh_every=1,
                                        rl_updates_per_iter=1000, sample_test_actions=False, tasks_per_iter=3)},
+    "course budget": {algo: COURSE for algo in ("pearl", "varibad")},
 }
-NAMED_ARMS = ("CPU-hour study",)  # tables and file names call it by its name, the other arms by their settings
+NAMED_ARMS = ("CPU-hour study", "course budget")  # tables and file names call these by name, other arms by setting
 # (finding, [(env, metric, episodes, cell a, cell b, claim[, arm])]): cells "algo memory" of the arm's runs (none: of
 # the defaults'); claim ">" = a is better than b, "=" = no effect.
 FINDINGS = [
@@ -957,6 +959,70 @@ def write_scorecard(groups, path):
     envs = ("point", "cheetah", "ant")
     table = [[finding] + [first.get((finding, env), "–") for env in envs] for finding, _ in FINDINGS]
     write_copied_table(markdown_table(["finding", *envs], table), path)
+
+
+# Checks beside the paper's findings, by the same rule (`comparison`) and outside Holm's family. {file: [(env,
+# metric, episodes, cell a, cell b, claim, config of a, config of b)]}: cells "algo memory" of runs with that config.
+STUDY, FP32, BF16 = dict(budget="study"), dict(precision="fp32"), dict(precision="bf16")
+CHECKS = {
+    "course.md": [  # the study's two largest effects at the defaults and at --budget course (README, Quickstart)
+        ("point", "success", (1,), "varibad long", "pearl long", ">", STUDY, STUDY),
+        ("point", "success", (1,), "varibad long", "pearl long", ">", COURSE, COURSE),
+        ("point", "success", ALL_EPISODES, "varibad long", "varibad short", ">", STUDY, STUDY),
+        ("point", "success", ALL_EPISODES, "varibad long", "varibad short", ">", COURSE, COURSE)],
+    "precision.md": [  # --precision bf16 learns as fp32 does: a claim of no effect (README, Budgets)
+        ("point", "success", ALL_EPISODES, "pearl short", "pearl short", "=", BF16, FP32),
+        ("point", "success", ALL_EPISODES, "varibad long", "varibad long", "=", BF16, FP32),
+        ("cheetah", "returns", ALL_EPISODES, "pearl short", "pearl short", "=", BF16, FP32)],
+}
+
+
+def check_runs(groups, env, cell, config):
+    """The runs of a check's cell: of its env, algo and memory, holding `config`, in a group that departs from the
+    defaults in `config`'s keys alone (a folder of course runs only is its own defaults)."""
+    algo, memory = cell.split()
+    return [run for (env_, algo_, memory_, setting), runs in groups.items() for run in runs
+            if (env_, algo_, memory_) == (env, algo, memory)
+            and all(run["config"].get(key) == value for key, value in config.items())
+            and {part.split("=")[0] for part in setting.split()} <= config.keys()]
+
+
+def write_checks(groups, path, checks):
+    """course.md, precision.md: a row per check whose cells have runs, labelled by verdicts.md's rule, with the
+    CPU-minutes of a training run per cell; then, for checks between two configs of one cell, every pair of runs."""
+    rows, pairs = [], []
+    for env, metric, episodes, a, b, claim, config_a, config_b in checks:
+        runs_a, runs_b = check_runs(groups, env, a, config_a), check_runs(groups, env, b, config_b)
+        if not (runs_a and runs_b):
+            continue
+        row = comparison(runs_a, runs_b, a.split()[0] == b.split()[0], env, metric, episodes, claim)
+        name_a, name_b = (next(f"{key}={value}" for key, value in config.items()) for config in (config_a, config_b))
+        compared = f"{a}: {name_a} − {name_b}" if a == b else f"{a} − {b} ({name_a})"
+        minutes = []  # of CPU time, or wall time where a progress.csv predates the CPU time
+        for runs, seeds in zip((runs_a, runs_b), row["seeds"]):
+            cpu = np.mean([run["cpu_time_s"] for run in runs if run["seed"] in seeds]) / 60
+            wall = np.mean([run["wall_time_s"] for run in runs if run["seed"] in seeds]) / 60
+            minutes.append(f"{cpu:.1f}" if np.isfinite(cpu) else f"{wall:.1f} wall")
+        interval = "–" if row["low"] is None else f"{row['difference']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]"
+        seeds_a, seeds_b = (",".join(map(str, seeds)) for seeds in row["seeds"])
+        rows.append([env, f"{METRIC_NAMES[metric]} ({window_name(episodes)})", compared,
+                     "a better" if claim == ">" else f"no effect (±{row['margin']:g})",
+                     " ".join(f"{x:.3f}" for x in row["a"]), " ".join(f"{x:.3f}" for x in row["b"]), interval,
+                     f"paired, seeds {seeds_a}" if row["paired"] else f"Welch, seeds {seeds_a} / {seeds_b}",
+                     f"**{row['label']}**", " / ".join(minutes)])
+        for seed in row["seeds"][0] if a == b else ():
+            run_a, run_b = ([run for run in runs if run["seed"] == seed][-1] for runs in (runs_a, runs_b))
+            ratio = run_a["cpu_time_s"] / run_b["cpu_time_s"]
+            pairs.append([env, compared, str(seed), *(episode_values(run["adaptation"][key].mean(axis=(0, 1)), key)
+                                                      for key in ("success", "returns") for run in (run_a, run_b)),
+                          cpu_seconds(run_a["cpu_time_s"]), cpu_seconds(run_b["cpu_time_s"]),
+                          f"{ratio:.2f}" if np.isfinite(ratio) else "–"])
+    header = ["env", "metric (episodes)", "a − b", "claim", "per-seed a", "per-seed b", "a − b [95% CI]", "test",
+              "verdict", "CPU-min per run, a / b"]
+    pair_header = ["env", "a − b", "seed", "success ep 1-5, a", "success ep 1-5, b", "return ep 1-5, a",
+                   "return ep 1-5, b", "CPU s, a", "CPU s, b", "CPU a / b"]
+    pair_lines = ["", *markdown_table(pair_header, pairs)] if pairs else []
+    write_copied_table(rows and [*markdown_table(header, rows), *pair_lines], path)
 
 
 def write_copied_table(lines, path):
@@ -1482,6 +1548,8 @@ def main(argv=None):
                         (write_scorecard, "scorecard.md"), (write_dial_verdicts, "dial.md"),
                         (write_ant_study, "ant_study.md"), (write_results_tables, "tables.md")):
         write(groups, args.out / name)
+    for name, checks in CHECKS.items():
+        write_checks(groups, args.out / name, checks)
     return 0
 
 

@@ -32,7 +32,7 @@ def memory_rounds(memory):
     k = memory[len("last-"):] if isinstance(memory, str) and memory.startswith("last-") else ""
     if not (k.isdecimal() and k == str(int(k)) and int(k) >= 1):  # last-3, not last-0, last-03 or last-x
         raise ValueError(f"unknown memory mode {memory!r}; expected one of {', '.join(MEMORY_MODES)} "
-                         "or last-K (K >= 1)")
+                         "or last-K (K >= 1), or a mode of your own in inference_window")
     return int(k)
 
 

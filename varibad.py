@@ -37,6 +37,9 @@ ENV_DEFAULTS = {  # over the flags' own defaults
     "ant": dict(iterations=1100, vae_updates_per_iter=10, tasks_per_iter=10, refresh_every=10, eval_every=25,
                 sample_test_actions=True),  # the policy's mean action stands still
 }
+# --budget course: a point-robot run of about 5 CPU-minutes, at which the study's two largest effects still
+# show (RESULTS.md, "The course budget"). The same in both files.
+COURSE_BUDGET = dict(iterations=100, rl_updates_per_iter=100)
 
 
 def parse_args(argv=None):
@@ -45,9 +48,12 @@ def parse_args(argv=None):
                                 allow_abbrev=False)  # flags spelled out, so that analyze.py plan can match them
     p.add_argument("--env", choices=ENV_NAMES, default="point", help="task family")
     p.add_argument("--memory", type=memory_mode, default="long", help=f"memory of the inference data: "
-                   f"{', '.join(MEMORY_MODES)} or last-K, the latest K collection rounds of a task (short = last-1)")
+                   f"{', '.join(MEMORY_MODES)} or last-K, the latest K collection rounds of a task (short = last-1); "
+                   "or a mode of your own (buffers.py)")
     p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="run seed (tune on >= 100; study seeds 0-9)")
     p.add_argument("--iterations", type=int_in(1, 10**7), help="training iterations")
+    p.add_argument("--budget", choices=("study", "course"), default="study",
+                   help="study: the defaults below; course: a point run of about 5 CPU-minutes (COURSE_BUDGET)")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped run from its checkpoint.pt")
     p.add_argument("--eval-only", metavar="PATH", help="the final test of a model.pt or checkpoint.pt, as a new run")
@@ -94,19 +100,31 @@ def parse_args(argv=None):
     p.add_argument("--buffer-capacity", type=int_in(1, 10**7), default=100_000, help="transitions per task (FIFO)")
     # The machine
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="bf16: the SAC updates' hidden layers multiply in bfloat16 (autocast; README, Budgets)")
     p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (tests/benchmark.py busy)")
     p.add_argument("--checkpoint-every", type=int_in(1, 10**7), default=40, help="iterations between checkpoints")
     return resolve(p, argv)
 
 
 # ----------------------------------------------------------------------------- networks
+class FullPrecisionLinear(nn.Linear):
+    """A network's output layer, fp32 under --precision bf16 too: what leaves a network (Q values, means, log stds,
+    variances) keeps fp32's 24-bit mantissa (bf16's 8 bits round a Q value of 500 to a multiple of 2), and every
+    loss, target and KL computed from it is fp32."""
+
+    def forward(self, x):
+        with torch.autocast(x.device.type, enabled=False):
+            return super().forward(x.float())
+
+
 def mlp(in_dim, widths, out_dim):
     """Linear-ReLU layers of the given widths, then a linear output layer."""
     dims = [in_dim, *widths]
     modules = []
     for a, b in zip(dims[:-1], dims[1:]):
         modules += [nn.Linear(a, b), nn.ReLU()]
-    return nn.Sequential(*modules, nn.Linear(dims[-1], out_dim))
+    return nn.Sequential(*modules, FullPrecisionLinear(dims[-1], out_dim))
 
 
 class BeliefEncoder(nn.Module):
@@ -417,6 +435,10 @@ def main(argv=None):
     optimizers = make_optimizers(agent, args)
     buffer = MultiTaskBuffer(len(train_tasks), memory=args.memory, capacity=args.buffer_capacity)
     target_entropy = -float(act_dim)
+    # --precision bf16: the updates' hidden layers multiply in bfloat16 (FullPrecisionLinear keeps the rest fp32).
+    # No weight cache: a cached bf16 copy would go stale at the first optimizer step, and training diverges.
+    bf16_updates = torch.autocast(args.device, torch.bfloat16, enabled=args.precision == "bf16",
+                                  cache_enabled=False)
 
     state = dict(agent=agent, optimizers=optimizers, buffer=buffer, rng=rng, envs=envs)  # what a checkpoint holds
     with Run(parser, args, checkpoint, state, env_steps=0, updates=0, vae_updates=0) as run:
@@ -431,8 +453,10 @@ def main(argv=None):
             run.counts["env_steps"] += collect(agent, envs, tasks, buffer, args.rollouts_per_task, args)
 
             # 2. Update: SAC on the stored beliefs, then the VAE (ELBO), then re-encode the stored beliefs
-            sac_losses = [sac_update(agent, optimizers, buffer, args, rng, target_entropy)
-                          for _ in range(args.rl_updates_per_iter)]
+            # (bf16: SAC only; the VAE stays fp32: its GRU carries a belief along a rollout, where rounding compounds)
+            with bf16_updates:
+                sac_losses = [sac_update(agent, optimizers, buffer, args, rng, target_entropy)
+                              for _ in range(args.rl_updates_per_iter)]
             vae_losses = [vae_update(agent, optimizers["vae"], buffer, args, rng)
                           for _ in range(args.vae_updates_per_iter)]
             if not args.stale_beliefs and (iteration + 1) % args.refresh_every == 0:
@@ -511,7 +535,7 @@ def resolve(p, argv):
     few flags (argparse keeps the last). The run's command line: every flag with its resolved value."""
     argv = sys.argv[1:] if argv is None else list(argv)
     early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    for flag in ("--env", "--resume", "--eval-only", "--out"):
+    for flag in ("--env", "--budget", "--resume", "--eval-only", "--out"):
         early.add_argument(flag)
     typed, checkpoint = early.parse_known_args(argv)[0], None
     if mode := "--resume" if typed.resume else "--eval-only" if typed.eval_only else None:
@@ -533,7 +557,13 @@ def resolve(p, argv):
         if typed.resume and (path.parent / "model.pt").exists():
             p.error(f"--resume: {path.parent} is finished (its final test and model.pt are written)")
         argv = [str(arg) for arg in checkpoint["command_line"]] + argv
-    p.set_defaults(**ENV_DEFAULTS.get(early.parse_known_args(argv)[0].env or p.get_default("env"), {}))
+    recorded = early.parse_known_args(argv)[0]
+    env = recorded.env or p.get_default("env")
+    p.set_defaults(**ENV_DEFAULTS.get(env, {}))
+    if recorded.budget == "course":
+        if env != "point":
+            p.error(f"--budget course is sized for the point robot, not --env {env}")
+        p.set_defaults(**COURSE_BUDGET)
     args = p.parse_args(argv)
     check_args(p, args)
     if args.device == "cuda" and not torch.cuda.is_available():

@@ -346,6 +346,60 @@ def bench_varibad(args):
     return rows
 
 
+def native_bf16():
+    """Whether this CPU multiplies bfloat16 natively: its flags (Linux: avx512_bf16, amx_bf16; Arm: bf16)."""
+    try:
+        flags = set(Path("/proc/cpuinfo").read_text().split())
+    except OSError:  # not Linux: torch's capability alone
+        flags = set()
+    return sorted(flags & {"avx512_bf16", "amx_bf16", "bf16"})
+
+
+def bench_precision(args):
+    """SAC updates per CPU-second in fp32 and under --precision bf16, side by side (interleaved), at the cheetah
+    and ant defaults, one thread. VariBAD's VAE stays fp32, so only its SAC update is timed."""
+    import torch
+
+    import pearl
+    import varibad
+
+    def cpu_rate(step):  # calls per CPU-second, after two warm-up calls
+        step(), step()
+        count, start = 0, time.process_time()
+        while time.process_time() - start < args.seconds:
+            step()
+            count += 1
+        return count / (time.process_time() - start)
+
+    rows, native = [], native_bf16()
+    for module in (pearl, varibad):
+        for env_name in ("cheetah", "ant"):
+            cfg, agent, env_pool, buffer, obs_dim, act_dim = algorithm_setup(module, env_name, 1)
+            rng, tasks = np.random.default_rng(0), list(range(len(env_pool[0].train_tasks)))
+            for first in range(0, len(tasks), len(env_pool)):
+                some = tasks[first:first + len(env_pool)]
+                if module is pearl:
+                    pearl.collect(agent, env_pool, some, buffer, [pearl.PRIOR_CONTEXT], cfg, rng)
+                else:
+                    varibad.collect(agent, env_pool, some, buffer, 1, cfg, random_actions=True)
+            optimizers = module.make_optimizers(agent, cfg)
+
+            def update(bf16):
+                with torch.autocast("cpu", torch.bfloat16, enabled=bf16, cache_enabled=False):  # as in main
+                    module.sac_update(agent, optimizers, buffer, cfg, rng, -float(act_dim))
+
+            fp32_rate, bf16_rate = best_of([lambda: cpu_rate(lambda: update(False)),
+                                            lambda: cpu_rate(lambda: update(True))])
+            rows.append([module.ALGO, env_name, f"{cfg.meta_batch} x {cfg.batch_size}", str(cfg.hidden),
+                         f"{fp32_rate:.1f}", f"{bf16_rate:.1f}", f"{bf16_rate / fp32_rate:.2f}x"])
+    print_table(f"SAC updates per CPU-second, fp32 vs --precision bf16 (1 thread; torch CPU capability "
+                f"{torch.backends.cpu.get_cpu_capability()}, native bf16: {', '.join(native) or 'no'})",
+                ["algo", "env", "batch", "width", "fp32 upd/s", "bf16 upd/s", "bf16 / fp32"], rows)
+    if not native:
+        print("This CPU has no native bfloat16: autocast emulates it, and bf16 is expected to be slower here.")
+    return rows
+
+
 def filled_run(module, env_name):
     """A Run at the end of a default-budget run of `module` on `env_name`: networks, optimizers and a buffer
     holding as many transitions per task as the default iterations collect (random numbers,
@@ -478,6 +532,7 @@ SECTIONS = {
     "buffer": bench_buffer,
     "pearl": bench_pearl,
     "varibad": bench_varibad,
+    "precision": bench_precision,
     "checkpoint": bench_checkpoint,
     "shift": bench_shift,
     "busy": bench_busy,

@@ -718,6 +718,41 @@ def test_verdicts_pair_memories_of_one_algorithm_and_use_scipys_intervals(tmp_pa
 
 
 
+def test_the_checks_label_the_course_budget_and_bf16_by_the_findings_rule(tmp_path):
+    """Planted: at --budget course VariBAD long is 0.3 above short and 0.6 above PEARL long on 3 seeds, and bf16
+    PEARL short is fp32's within 0.005 per seed: course.md reads supported twice (no study runs: no study rows),
+    precision.md supported, with a row per pair of runs."""
+    runs = tmp_path / "runs"
+    course = dict(budget="course", iterations=100, rl_updates_per_iter=100)
+    for seed in range(3):
+        make_run(runs, "point", "varibad", "long", seed, 0.8 - 0.02 * seed, [1] * 5, **course)
+        make_run(runs, "point", "varibad", "short", seed, 0.5 - 0.03 * seed, [1] * 5, **course)
+        make_run(runs, "point", "pearl", "long", seed, 0.2 + 0.02 * seed, [1] * 5, **course)
+        make_run(runs, "point", "pearl", "short", seed, 0.4 + 0.05 * seed, [1] * 5)
+        make_run(runs, "point", "pearl", "short", seed, 0.4 + 0.05 * seed + 0.005 * (seed - 1), [1] * 5,
+                 precision="bf16")
+    groups = analyze.group_runs(analyze.load_runs(runs)[0])
+    for name, checks in analyze.CHECKS.items():
+        analyze.write_checks(groups, tmp_path / name, checks)
+    course_rows = [line for line in (tmp_path / "course.md").read_text().splitlines() if line.startswith("| point")]
+    assert len(course_rows) == 2 and all("**supported**" in line for line in course_rows), course_rows
+    assert "| varibad long − pearl long (budget=course) | a better | 0.800 0.780 0.760 | 0.200 0.220 0.240 | " \
+           "+0.560 [" in course_rows[0]
+    precision = (tmp_path / "precision.md").read_text()
+    assert "| point | success (ep 1-5) | pearl short: precision=bf16 − precision=fp32 | no effect (±0.1) |" in precision
+    assert "**supported**" in precision and precision.count("| point | pearl short: precision=bf16 − precision=fp32 |") == 3
+
+
+def test_the_course_arm_is_what_budget_course_changes():
+    """analyze.py's course arm is the scripts' COURSE_BUDGET: the settings in which `--budget course` departs."""
+    for algo in ("pearl", "varibad"):
+        course, = analyze.ask_script(algo, [["--env", "point", "--budget", "course"]])
+        defaults = analyze.script_defaults(algo)["point"]
+        changed = {key: value for key, value in course.items()
+                   if key not in analyze.BOOKKEEPING and value != defaults.get(key)}
+        assert changed == analyze.COURSE == analyze.ARMS["course budget"][algo]
+
+
 def test_a_comparison_with_one_seed_says_too_few_seeds_instead_of_vanishing(tmp_path):
     """VariBAD on seed 0 only, PEARL on seeds 0-2: its rows are in the table, without an interval, labelled
     too few seeds; a comparison without runs in one of its cells still has no row."""

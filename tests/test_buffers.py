@@ -758,7 +758,8 @@ def test_the_window_report_shows_each_round_s_share_and_the_ages():
                           "mean age,      long: inference  71.0, RL  71.0 iterations"]
     bad = subprocess.run([sys.executable, buffers_py, "--report", "no-such-mode"], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.splitlines()[-1].endswith("unknown memory mode 'no-such-mode'; "
-                                                                         "expected one of long, short, short-all or last-K (K >= 1)")
+                                                                         "expected one of long, short, short-all or last-K (K >= 1), or a mode of your own "
+                                                                         "in inference_window")
 
 
 def test_a_window_cannot_rewrite_the_buffer_through_its_history(monkeypatch):

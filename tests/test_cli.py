@@ -128,6 +128,34 @@ def test_the_ant_tests_sample_actions_and_the_record_spells_out_either_choice(al
 
 
 @ALGOS
+def test_the_course_budget_is_the_point_defaults_but_its_own_and_a_flag_still_wins(algo):
+    """--budget course changes exactly COURSE_BUDGET's settings; --budget study is no flag at all; a flag typed
+    beside it wins, and the recorded command line gives the same run again."""
+    _, study, _ = algo.parse_args(["--env", "point"])
+    _, course, _ = algo.parse_args(["--env", "point", "--budget", "course"])
+    changed = {key for key in vars(study) if getattr(study, key) != getattr(course, key)} - {"command_line"}
+    assert changed == set(algo.COURSE_BUDGET) | {"budget"}
+    assert all(getattr(course, key) == value for key, value in algo.COURSE_BUDGET.items())
+    assert vars(algo.parse_args(["--env", "point", "--budget", "study"])[1]) == vars(study)
+    assert algo.parse_args(["--budget", "course", "--hidden", "32"])[1].hidden == 32
+    assert vars(algo.parse_args(course.command_line)[1]) == vars(course)
+
+
+@ALGOS
+def test_bf16_keeps_network_outputs_fp32_and_learns_along_with_fp32(algo, tmp_path):
+    """Under autocast the hidden layers are bfloat16, every output layer fp32. A bf16 run's losses stay close to
+    its fp32 twin's; with autocast's weight cache (stale after the first optimizer step) they would drift apart."""
+    net = algo.mlp(4, (8, 8), 2)
+    with torch.autocast("cpu", torch.bfloat16):
+        assert net[0](torch.ones(1, 4)).dtype == torch.bfloat16 and net(torch.ones(1, 4)).dtype == torch.float32
+    extra = ["--iterations", "4", "--rl-updates-per-iter", "60", "--hidden", "64", "--batch-size", "32"]
+    runs = {precision: read_progress(tiny_run(algo, tmp_path / precision, *extra, "--precision", precision))
+            for precision in ("fp32", "bf16")}
+    for fp32_row, bf16_row in zip(runs["fp32"], runs["bf16"]):
+        assert float(bf16_row["q_loss"]) == pytest.approx(float(fp32_row["q_loss"]), rel=0.25), (fp32_row, bf16_row)
+
+
+@ALGOS
 @pytest.mark.parametrize("argv, fragments", [
     (["--seed", "-1"], ["--seed", "must be an integer in [0, 4294967295]"]),
     (["--seed", "18446744073709551616"], ["--seed", "must be an integer in"]),
@@ -148,9 +176,12 @@ def test_the_ant_tests_sample_actions_and_the_record_spells_out_either_choice(al
     (["--env", "moon"], ["--env"]),
     (["--memory", "no-such-mode"], ["--memory"]),
     (["--gamma", "1.5"], ["gamma"]),
+    (["--budget", "course", "--env", "cheetah"], ["--budget course is sized for the point robot"]),
+    (["--budget", "week"], ["--budget"]),
+    (["--precision", "fp16"], ["--precision"]),
 ], ids=["seed", "seed-2^64", "threads-2^31", "threads-0", "batch-size", "batch-size-1e10", "hidden", "encoder-hidden",
         "latent-dim", "final-runs", "eval-episodes-0", "eval-episodes-1e9", "checkpoint-every", "capacity",
-        "meta-batch", "tasks-per-iter", "env", "memory", "gamma"])
+        "meta-batch", "tasks-per-iter", "env", "memory", "gamma", "course-cheetah", "budget", "precision"])
 def test_bad_arguments_fail_before_any_run_folder(algo, argv, fragments, tmp_path, capsys):
     out = tmp_path / "runs"
     expect_usage_error(algo, argv + ["--out", str(out)], capsys, *fragments)

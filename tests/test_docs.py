@@ -91,6 +91,20 @@ def test_the_written_tables_are_what_the_store_gives(tmp_path, name, write, firs
         f"{out}/{name} is stale: run python analyze.py results --seeds {first}-{last} --out {out}")
 
 
+@pytest.mark.parametrize("name, first, last, out", [("course.md", 0, 9, "figures"),
+                                                     ("precision.md", 100, 199, "figures/tuning")])
+def test_the_checks_are_what_the_store_gives_and_results_md_holds_them(tmp_path, name, first, last, out):
+    """The course budget's checks (study seeds) and bf16's (tuning seeds), byte for byte, pasted into RESULTS.md;
+    no file while the store holds no runs for them."""
+    analyze.write_checks(store_groups(first, last), tmp_path / name, analyze.CHECKS[name])
+    committed = ROOT / out / name
+    assert (tmp_path / name).exists() == committed.exists(), f"{out}/{name} is stale: run analyze.py results"
+    if committed.exists():
+        assert (tmp_path / name).read_bytes() == committed.read_bytes(), f"{out}/{name} is stale"
+        assert pasted(str(committed.relative_to(ROOT / "figures"))) == [committed.read_text(encoding="utf-8")], (
+            f"paste {out}/{name} into RESULTS.md between its markers")
+
+
 def test_results_md_tables_are_the_blocks_of_tables_md():
     """Each table of RESULTS.md is the block of its name in one of the two tables.md, and each block is there."""
     generated = {}
