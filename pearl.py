@@ -35,7 +35,7 @@ ENV_DEFAULTS = {  # over the flags' own defaults
     "cheetah": dict(iterations=200),
     "ant": dict(iterations=1300, eval_every=25, sample_test_actions=True),  # the mean action stands still
 }
-# --budget course: a point-robot run of about 5 CPU-minutes, at which the study's two largest effects still
+# --budget course: a point-robot run of 4-7 CPU-minutes, at which the study's two largest effects still
 # show (RESULTS.md, "The course budget"). The same in both files.
 COURSE_BUDGET = dict(iterations=100, rl_updates_per_iter=100)
 
@@ -51,7 +51,7 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int_in(0, 2**32 - 1), default=0, help="run seed (tune on >= 100; study seeds 0-9)")
     p.add_argument("--iterations", type=int_in(1, 10**7), help="training iterations")
     p.add_argument("--budget", choices=("study", "course"), default="study",
-                   help="study: the defaults below; course: a point run of about 5 CPU-minutes (COURSE_BUDGET)")
+                   help="study: the defaults below; course: a point run of 4-7 CPU-minutes (COURSE_BUDGET)")
     p.add_argument("--out", default="runs", help="parent folder of the run folder")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped run from its checkpoint.pt")
     p.add_argument("--eval-only", metavar="PATH", help="the final test of a model.pt or checkpoint.pt, as a new run")
