@@ -970,7 +970,7 @@ CHECKS = {
         ("point", "success", (1,), "varibad long", "pearl long", ">", COURSE, COURSE),
         ("point", "success", ALL_EPISODES, "varibad long", "varibad short", ">", STUDY, STUDY),
         ("point", "success", ALL_EPISODES, "varibad long", "varibad short", ">", COURSE, COURSE)],
-    "precision.md": [  # --precision bf16 learns as fp32 does: a claim of no effect (README, Budgets)
+    "precision.md": [  # --precision bf16 learns as fp32 does: a claim of no effect
         ("point", "success", ALL_EPISODES, "pearl short", "pearl short", "=", BF16, FP32),
         ("point", "success", ALL_EPISODES, "varibad long", "varibad long", "=", BF16, FP32),
         ("cheetah", "returns", ALL_EPISODES, "pearl short", "pearl short", "=", BF16, FP32)],

@@ -101,7 +101,7 @@ def parse_args(argv=None):
     # The machine
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                   help="bf16: the SAC updates' hidden layers multiply in bfloat16 (autocast; README, Budgets)")
+                   help="bf16: SAC's hidden layers multiply in bfloat16 (autocast; tests/benchmark.py precision)")
     p.add_argument("--threads", type=int_in(1, 256), default=1, help="torch CPU threads (tests/benchmark.py busy)")
     p.add_argument("--checkpoint-every", type=int_in(1, 10**7), default=40, help="iterations between checkpoints")
     return resolve(p, argv)
