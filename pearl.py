@@ -145,7 +145,7 @@ class ContextEncoder(nn.Module):
         if self.kind == "mlp":
             mu, pre_var = self.net(context).chunk(2, dim=-1)
             return product_of_gaussians(mu, F.softplus(pre_var))
-        with torch.autocast(context.device.type, enabled=False):  # fp32: rounding would compound along the context
+        with torch.autocast(context.device.type, enabled=False):  # the recurrence in fp32, as VariBAD's encoder
             _, last_hidden = self.gru(context)
         mu, pre_var = self.head(last_hidden[0]).chunk(2, dim=-1)
         return mu, F.softplus(pre_var) + 1e-7

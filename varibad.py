@@ -453,7 +453,7 @@ def main(argv=None):
             run.counts["env_steps"] += collect(agent, envs, tasks, buffer, args.rollouts_per_task, args)
 
             # 2. Update: SAC on the stored beliefs, then the VAE (ELBO), then re-encode the stored beliefs
-            # (bf16: SAC only; the VAE stays fp32: its GRU carries a belief along a rollout, where rounding compounds)
+            # (bf16: SAC only; the VAE, whose belief all of SAC conditions on, stays fp32 until a run shows bf16 there)
             with bf16_updates:
                 sac_losses = [sac_update(agent, optimizers, buffer, args, rng, target_entropy)
                               for _ in range(args.rl_updates_per_iter)]
