@@ -110,8 +110,8 @@ def parse_args(argv=None):
 # ----------------------------------------------------------------------------- networks
 class FullPrecisionLinear(nn.Linear):
     """A network's output layer, fp32 under --precision bf16 too: what leaves a network (Q values, means, log stds,
-    variances) keeps fp32's 24-bit mantissa (bf16's 8 bits round a Q value of 500 to a multiple of 2), and every
-    loss, target and KL computed from it is fp32."""
+    variances) keeps fp32's 24-bit mantissa, and every loss, target and KL computed from it is fp32. A bf16 one makes
+    the critic's gradient further from fp32's on every trained run measured (tests/benchmark.py precision)."""
 
     def forward(self, x):
         with torch.autocast(x.device.type, enabled=False):

@@ -3,6 +3,7 @@
     python tests/benchmark.py                 # every section
     python tests/benchmark.py envs buffer     # chosen sections
     python tests/benchmark.py --seconds 0.5   # shorter measurements
+    python tests/benchmark.py precision --checkpoint RUN/checkpoint.pt   # bf16's gradient error on a trained run
 
 Each section is one function `bench_<name>(args)` that measures, prints its table with `print_table`
 and returns its rows; register it in SECTIONS (PEARL / VariBAD sections go there too).
@@ -397,6 +398,75 @@ def bench_precision(args):
                 ["algo", "env", "batch", "width", "fp32 upd/s", "bf16 upd/s", "bf16 / fp32"], rows)
     if not native:
         print("This CPU has no native bfloat16: autocast emulates it, and bf16 is expected to be slower here.")
+    for path in args.checkpoint:
+        rows += bf16_gradient_error(Path(path))
+    return rows
+
+
+def bf16_gradient_error(path, batches=16):
+    """Why the output layers stay fp32: one SAC step's gradients on a trained run's checkpoint.pt, under bf16 with
+    fp32 output layers (as the scripts run) and with bf16 output layers, against fp32 on the same batch. The error is
+    |g - g_fp32| / |g_fp32|, the median over `batches` batches; the yardstick is the same between two fp32 batches."""
+    import copy
+
+    import torch
+
+    import pearl
+    import varibad
+
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    module = {"pearl": pearl, "varibad": varibad}[checkpoint["algo"]]
+    _, cfg, _ = module.parse_args([str(arg) for arg in checkpoint["command_line"]])
+    torch.set_num_threads(1)
+    env = envs.make_env(cfg.env)
+    act_dim = env.action_space.shape[0]
+    agent = module.Agent(env.observation_space.shape[0], act_dim, cfg)
+    agent.load_state_dict(checkpoint["model"])
+    optimizers = module.make_optimizers(agent, cfg)
+    for name, optimizer in optimizers.items():
+        optimizer.load_state_dict(checkpoint["optimizers"][name])
+    buffer = MultiTaskBuffer(len(env.train_tasks), memory=cfg.memory, capacity=cfg.buffer_capacity)
+    buffer.load_state_dict({key: value.numpy() for key, value in checkpoint["buffer"].items()})
+    buffer.set_clock(checkpoint["loop"]["iteration"], cfg.iterations)
+
+    def gradients(seed, bf16=False, bf16_outputs=False):  # each optimizer's gradient at its step, from the checkpoint
+        step_agent, step_optimizers = copy.deepcopy((agent, optimizers))
+        grads = {}
+        for name, optimizer in step_optimizers.items():
+            def record(name=name, optimizer=optimizer, step=optimizer.step):
+                grads[name] = torch.cat([w.grad.flatten() for group in optimizer.param_groups
+                                         for w in group["params"] if w.grad is not None])
+                step()
+            optimizer.step = record
+        torch.manual_seed(seed)
+        full_precision_forward = module.FullPrecisionLinear.forward
+        if bf16_outputs:
+            module.FullPrecisionLinear.forward = torch.nn.Linear.forward
+        try:
+            with torch.autocast("cpu", torch.bfloat16, enabled=bf16, cache_enabled=False):
+                rng = np.random.default_rng(seed)
+                module.sac_update(step_agent, step_optimizers, buffer, cfg, rng, -float(act_dim))
+        finally:
+            module.FullPrecisionLinear.forward = full_precision_forward
+        return grads
+
+    errors = {}  # (optimizer, variant) -> relative errors over the batches
+    for seed in range(batches):
+        fp32 = gradients(seed)
+        variants = {"bf16, fp32 outputs": gradients(seed, bf16=True),
+                    "bf16 outputs too": gradients(seed, bf16=True, bf16_outputs=True),
+                    "fp32, another batch": gradients(seed + batches)}
+        for variant, grads in variants.items():
+            for name in ("critic_and_encoder", "critic", "actor"):
+                if name in fp32:
+                    errors.setdefault((name, variant), []).append(float((grads[name] - fp32[name]).norm()
+                                                                         / fp32[name].norm()))
+    names = sorted({name for name, _ in errors}, reverse=True)
+    variants = list(dict.fromkeys(variant for _, variant in errors))
+    rows = [[module.ALGO, cfg.env, name, *(f"{np.median(errors[name, variant]):.4f}" for variant in variants)]
+            for name in names]
+    print_table(f"gradient error against fp32 on the same batch, median of {batches} (trained: {path})",
+                ["algo", "env", "gradient", *variants], rows)
     return rows
 
 
@@ -543,6 +613,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sections", nargs="*", help=f"sections to run (default: all of {', '.join(SECTIONS)})")
     parser.add_argument("--seconds", type=float, default=1.0, help="length of one measurement (default 1.0)")
+    parser.add_argument("--checkpoint", nargs="*", default=[], help="precision: trained runs' checkpoint.pt files "
+                        "on which to compare one step's gradients in bf16 and fp32")
     args = parser.parse_args(argv)
     unknown = [name for name in args.sections if name not in SECTIONS]
     if unknown:
