@@ -47,7 +47,8 @@ METRIC_NAMES = {"success": "success", "returns": "return", "final_distance": "fi
                 "speed_error": "speed error", "latent_order": "latent order"}
 # Config fields that never make two runs different experiments (besides the seed): evaluating never changes training.
 BOOKKEEPING = {"seed", "out", "threads", "device", "eval_only", "resume", "checkpoint_every", "versions",
-               "command_line", "eval_every", "eval_runs", "final_runs", "trained_iterations"}
+               "command_line", "eval_every", "eval_runs", "final_runs", "trained_iterations",
+               "resumed_on_other_threads"}
 PAPER_MEMORIES = ("long", "short")  # the paper's cells, at the defaults; every other group is an arm or on the dial
 TUNING_SEEDS = 100  # the defaults were tuned on seeds >= 100; the study's seeds lie below
 
@@ -1202,6 +1203,10 @@ def write_summary(groups, path):
         retests = sum(1 for run in runs if is_retest(run))
         total = sum(run["wall_time_s"] for run in runs if not is_retest(run))  # a retest's training is its run's
         counted = f"{len(runs)} runs" + (f" ({retests} of them retests of a saved model)" if retests else "")
+        # a resume on other --threads summed in another order: its numbers do not follow from its command line
+        if resumed := [f"{run['algo']} {run['memory']} s{run['seed']}" for run in runs
+                       if run["config"].get("resumed_on_other_threads")]:
+            counted += f"; not bit-reproducible (resumed on other --threads): {', '.join(resumed)}"
         run_header = ["algo", "memory", "setting", "seed", "test runs", *names[:episodes * len(per_run)],
                       "latent order", "env steps", "wall s", "CPU s"]
         lines += [f"## {env}", "", *markdown_table(["env", "algo", "memory", "setting", "seeds", *names], group_rows),

@@ -497,7 +497,7 @@ def check_args(p, args):
 # part of the algorithm: argument types, the recorded command line, run folders, files written whole,
 # checkpoints and resume, signals, the progress log, the final test and --eval-only.
 EVAL_ONLY_FLAGS = ("--final-runs", "--threads", "--device", "--out", "--sample-test-actions",
-                   "--no-sample-test-actions")  # --resume takes none: the run goes on exactly as recorded
+                   "--no-sample-test-actions")  # --resume takes only --threads: the run goes on as recorded
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C; kill or a job's time limit; a closed terminal
 
 
@@ -539,10 +539,10 @@ def resolve(p, argv):
         early.add_argument(flag)
     typed, checkpoint = early.parse_known_args(argv)[0], None
     if mode := "--resume" if typed.resume else "--eval-only" if typed.eval_only else None:
-        own = (mode, *EVAL_ONLY_FLAGS) if typed.eval_only else (mode,)
+        own = (mode, *EVAL_ONLY_FLAGS) if typed.eval_only else (mode, "--threads")
         if refused := [arg.split("=")[0] for arg in argv if arg.startswith("--") and arg.split("=")[0] not in own]:
             p.error(f"{mode} uses the recorded settings; {', '.join(refused)} would be ignored (it takes "
-                    f"{', '.join(own[1:]) or 'no other flag'})")
+                    f"{', '.join(own[1:])})")
         path = Path(typed.resume) / "checkpoint.pt" if typed.resume else Path(typed.eval_only)
         try:  # weights_only: tensors and plain data only, so opening a file cannot run code
             checkpoint = torch.load(path, map_location="cpu", weights_only=True)
@@ -774,7 +774,8 @@ class Run:
         agent, optimizers, buffer, rng, envs = map(self.state.get, ("agent", "optimizers", "buffer", "rng", "envs"))
         try:
             loop = checkpoint["loop"]
-            iteration = loop["iteration"]
+            iteration, line = loop["iteration"], checkpoint["command_line"]
+            threads = int(line[line.index("--threads") + 1])  # the last segment's
             if not (isinstance(iteration, int) and len(loop["rows"]) == iteration <= self.args.iterations):
                 raise ValueError(f"its loop counters do not fit {self.args.iterations} iterations")
             agent.load_state_dict(checkpoint["model"])
@@ -794,6 +795,16 @@ class Run:
             self.p.error(f"--resume: {self.dir / 'checkpoint.pt'} does not fit the run built from its config "
                          f"({type(error).__name__}: {reason})")
         self.saved = self.done
+        if self.args.threads != threads:  # asked for: from here on the sums run in another order
+            try:
+                config = json.loads((self.dir / "config.json").read_text())
+                segments = config.setdefault("resumed_on_other_threads", [])  # after which iteration, how many
+                segments.append({"after": self.done, "threads": self.args.threads})
+            except (OSError, ValueError, AttributeError) as error:
+                self.p.error(f"--resume: {self.dir / 'config.json'} cannot record --threads ({type(error).__name__})")
+            write_atomically(self.dir / "config.json", json.dumps(config, indent=2).encode())
+            say(f"--threads {self.args.threads}, the run so far {threads}: from iteration {self.done} on it is not "
+                "bit-identical to the run left alone (config.json records it)")
         (self.dir / "adaptation.npz").unlink(missing_ok=True)  # a final test without model.pt is redone
         write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
         say(f"resumed {self.dir} after iteration {self.done} of {self.args.iterations}")

@@ -217,6 +217,18 @@ def test_a_retests_copied_training_is_counted_and_drawn_once(tmp_path, monkeypat
         out / "summary.md").read_text(encoding="utf-8")
 
 
+def test_a_run_resumed_on_other_threads_pools_with_its_cell_and_is_named_not_bit_reproducible(tmp_path):
+    runs = tmp_path / "runs"
+    make_run(runs, "point", "pearl", "long", 0, 0.5, [1] * 5)
+    make_run(runs, "point", "pearl", "long", 1, 0.5, [1] * 5, resumed_on_other_threads=[{"after": 3, "threads": 2}])
+    groups = analyze.group_runs(analyze.load_runs(runs)[0])
+    assert [(key, [run["seed"] for run in members]) for key, members in groups.items()] == [
+        (("point", "pearl", "long", ""), [0, 1])]
+    analyze.write_summary(groups, tmp_path / "summary.md")
+    assert "2 runs; not bit-reproducible (resumed on other --threads): pearl long s1," in (
+        tmp_path / "summary.md").read_text(encoding="utf-8")
+
+
 def test_ablations_are_grouped_apart_and_named(tmp_path):
     """Runs that differ in a config value (not the seed, not bookkeeping) are separate groups, named by it;
     on a tie between values the flag's default is the common one, so its group is "default"."""

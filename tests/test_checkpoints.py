@@ -9,6 +9,7 @@ import csv
 import fcntl
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -109,10 +110,38 @@ def test_a_run_killed_between_checkpoints_resumes_to_the_same_numbers(algo, tmp_
 
 
 @ALGOS
-def test_resume_takes_no_other_flag(algo, tmp_path, capsys):
+def test_a_resume_on_other_threads_says_so_and_config_json_records_it(algo, tmp_path, capsys):
+    """Another --threads sums in another order: asked for on the resume, it is said and recorded for analyze.py
+    (which calls such a run not bit-reproducible); the run's own --threads records nothing."""
+    process = start(algo, *argv(algo, tmp_path / "runs", 6))
+    run_dir = wait_for_rows(process, tmp_path / "runs", 4)  # checkpoint after 3 rows
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=60)
+    same = Path(shutil.copytree(run_dir, tmp_path / "same" / run_dir.name))
+    capsys.readouterr()
+    algo.main(["--resume", str(run_dir), "--threads", "2"])
+    out = capsys.readouterr().out
+    assert "--threads 2, the run so far 1: from iteration 3 on it is not bit-identical" in out, out
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["resumed_on_other_threads"] == [{"after": 3, "threads": 2}] and config["threads"] == 1
+    assert (run_dir / "model.pt").is_file()
+    assert "--threads 2" in " ".join(torch.load(run_dir / "checkpoint.pt", weights_only=True)["command_line"])
+    algo.main(["--resume", str(same), "--threads", "1"])
+    assert "bit-identical" not in capsys.readouterr().out
+    assert "resumed_on_other_threads" not in json.loads((same / "config.json").read_text())
+    (same / "model.pt").unlink()
+    (same / "config.json").write_text("[]")  # hand-edited: one line, not a traceback
+    with pytest.raises(SystemExit) as stop:
+        algo.main(["--resume", str(same), "--threads", "2"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "config.json cannot record --threads (AttributeError)" in err, err
+
+
+@ALGOS
+def test_resume_takes_no_other_flag_but_threads(algo, tmp_path, capsys):
     run_dir = algo.main(argv(algo, tmp_path, 2))
-    for extra, fragment in [(["--seed", "3"], "--seed would be ignored"), (["--lr", "0.1", "--env", "ant"], "--lr, --env"),
-                            (["--threads", "2"], "--threads would be ignored (it takes no other flag)"),
+    for extra, fragment in [(["--seed", "3"], "--seed would be ignored (it takes --threads)"),
+                            (["--lr", "0.1", "--env", "ant"], "--lr, --env"), (["--threads", "2"], "is finished"),
                             (["--iterations", "4"], "--iterations would be ignored"), ([], "is finished"),
                             (["--eval-only", str(run_dir / "model.pt")], "--eval-only would be ignored")]:
         with pytest.raises(SystemExit) as stop:
