@@ -1001,8 +1001,9 @@ def write_checks(groups, path, checks):
         compared = f"{a}: {name_a} − {name_b}" if a == b else f"{a} − {b} ({name_a})"
         minutes = []  # of CPU time, or wall time where a progress.csv predates the CPU time
         for runs, seeds in zip((runs_a, runs_b), row["seeds"]):
-            cpu = np.mean([run["cpu_time_s"] for run in runs if run["seed"] in seeds]) / 60
-            wall = np.mean([run["wall_time_s"] for run in runs if run["seed"] in seeds]) / 60
+            compared_runs = [{run["seed"]: run for run in runs}[seed] for seed in seeds]  # a seed's last, as compared
+            cpu = np.mean([run["cpu_time_s"] for run in compared_runs]) / 60
+            wall = np.mean([run["wall_time_s"] for run in compared_runs]) / 60
             minutes.append(f"{cpu:.1f}" if np.isfinite(cpu) else f"{wall:.1f} wall")
         interval = "–" if row["low"] is None else f"{row['difference']:+.3f} [{row['low']:+.3f}, {row['high']:+.3f}]"
         seeds_a, seeds_b = (",".join(map(str, seeds)) for seeds in row["seeds"])

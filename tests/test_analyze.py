@@ -733,9 +733,11 @@ def test_verdicts_pair_memories_of_one_algorithm_and_use_scipys_intervals(tmp_pa
 def test_the_checks_label_the_course_budget_and_bf16_by_the_findings_rule(tmp_path):
     """Planted: at --budget course VariBAD long is 0.3 above short and 0.6 above PEARL long on 3 seeds, and bf16
     PEARL short is fp32's within 0.005 per seed: course.md reads supported twice (no study runs: no study rows),
-    precision.md supported, with a row per pair of runs."""
+    precision.md supported, with a row per pair of runs. An older fp32 run of seed 0 (longer, far off) is left out
+    of the comparison and of its cost, as a seed's later run stands for it."""
     runs = tmp_path / "runs"
     course = dict(budget="course", iterations=100, rl_updates_per_iter=100)
+    make_run(runs, "point", "pearl", "short", 0, 0.9, [1] * 5, eval_rows=10)
     for seed in range(3):
         make_run(runs, "point", "varibad", "long", seed, 0.8 - 0.02 * seed, [1] * 5, **course)
         make_run(runs, "point", "varibad", "short", seed, 0.5 - 0.03 * seed, [1] * 5, **course)
@@ -753,6 +755,7 @@ def test_the_checks_label_the_course_budget_and_bf16_by_the_findings_rule(tmp_pa
     precision = (tmp_path / "precision.md").read_text()
     assert "| point | success (ep 1-5) | pearl short: precision=bf16 − precision=fp32 | no effect (±0.1) |" in precision
     assert "**supported**" in precision and precision.count("| point | pearl short: precision=bf16 − precision=fp32 |") == 3
+    assert "| 0.400 0.450 0.500 | +0.000 [" in precision and "| **supported** | 0.1 wall / 0.1 wall |" in precision
 
 
 def test_the_course_arm_is_what_budget_course_changes():
