@@ -1205,15 +1205,15 @@ def write_summary(groups, path):
         total = sum(run["wall_time_s"] for run in runs if not is_retest(run))  # a retest's training is its run's
         counted = f"{len(runs)} runs" + (f" ({retests} of them retests of a saved model)" if retests else "")
         # a resume on other --threads summed in another order: its numbers do not follow from its command line
-        if resumed := [f"{run['algo']} {run['memory']} s{run['seed']}" for run in runs
-                       if run["config"].get("resumed_on_other_threads")]:
-            counted += f"; not bit-reproducible (resumed on other --threads): {', '.join(resumed)}"
+        resumed = [f"{algo} {memory} {setting or 'default'} seed {run['seed']}" for (_, algo, memory, setting), group
+                   in members for run in group if run["config"].get("resumed_on_other_threads")]
+        resumed = f" Resumed on other --threads, not bit-reproducible: {'; '.join(resumed)}." if resumed else ""
         run_header = ["algo", "memory", "setting", "seed", "test runs", *names[:episodes * len(per_run)],
                       "latent order", "env steps", "wall s", "CPU s"]
         lines += [f"## {env}", "", *markdown_table(["env", "algo", "memory", "setting", "seeds", *names], group_rows),
                   "", f"### {env}: every run", "", *markdown_table(run_header, run_rows), "",
                   f"{counted}, {total:,.0f} s of training wall time in all ({total / 3600:.2f} h; with --threads 1 "
-                  "about the CPU time).", ""]
+                  f"about the CPU time).{resumed}", ""]
     path.write_text("\n".join(lines), encoding="utf-8")
     log(f"wrote {path}")
 

@@ -110,8 +110,9 @@ def parse_args(argv=None):
 # ----------------------------------------------------------------------------- networks
 class FullPrecisionLinear(nn.Linear):
     """A network's output layer, fp32 under --precision bf16 too: what leaves a network (Q values, means, log stds,
-    variances) keeps fp32's 24-bit mantissa, and every loss, target and KL computed from it is fp32. A bf16 one makes
-    the critic's gradient further from fp32's on every trained run measured (tests/benchmark.py precision)."""
+    variances) keeps fp32's 24-bit mantissa (bf16's 8 bits round a Q value of 500 to a multiple of 2), and every
+    loss, target and KL computed from it is fp32. A bf16 one moved the critic's gradient further from fp32's on all
+    four trained runs measured (tests/benchmark.py precision)."""
 
     def forward(self, x):
         with torch.autocast(x.device.type, enabled=False):
@@ -775,7 +776,7 @@ class Run:
         try:
             loop = checkpoint["loop"]
             iteration, line = loop["iteration"], checkpoint["command_line"]
-            threads = int(line[line.index("--threads") + 1])  # the last segment's
+            threads = int(line[line.index("--threads") + 1]) if "--threads" in line else self.p.get_default("threads")
             if not (isinstance(iteration, int) and len(loop["rows"]) == iteration <= self.args.iterations):
                 raise ValueError(f"its loop counters do not fit {self.args.iterations} iterations")
             agent.load_state_dict(checkpoint["model"])
@@ -795,16 +796,19 @@ class Run:
             self.p.error(f"--resume: {self.dir / 'checkpoint.pt'} does not fit the run built from its config "
                          f"({type(error).__name__}: {reason})")
         self.saved = self.done
+        try:  # config.json records each resume on other --threads (after which iteration, how many threads)
+            config = json.loads((self.dir / "config.json").read_text())
+            recorded = config.get("resumed_on_other_threads", [])
+            kept = [segment for segment in recorded if segment["after"] < self.done]  # later: lost in a crash
+        except (OSError, ValueError, AttributeError, KeyError, TypeError) as error:
+            self.p.error(f"--resume: {self.dir / 'config.json'} is not a run's config ({type(error).__name__})")
         if self.args.threads != threads:  # asked for: from here on the sums run in another order
-            try:
-                config = json.loads((self.dir / "config.json").read_text())
-                segments = config.setdefault("resumed_on_other_threads", [])  # after which iteration, how many
-                segments.append({"after": self.done, "threads": self.args.threads})
-            except (OSError, ValueError, AttributeError) as error:
-                self.p.error(f"--resume: {self.dir / 'config.json'} cannot record --threads ({type(error).__name__})")
-            write_atomically(self.dir / "config.json", json.dumps(config, indent=2).encode())
-            say(f"--threads {self.args.threads}, the run so far {threads}: from iteration {self.done} on it is not "
+            kept.append({"after": self.done, "threads": self.args.threads})
+            say(f"--threads {self.args.threads}, the run so far {threads}: after iteration {self.done} it is not "
                 "bit-identical to the run left alone (config.json records it)")
+        if kept != recorded:
+            config["resumed_on_other_threads"] = kept
+            write_atomically(self.dir / "config.json", json.dumps(config, indent=2).encode())
         (self.dir / "adaptation.npz").unlink(missing_ok=True)  # a final test without model.pt is redone
         write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
         say(f"resumed {self.dir} after iteration {self.done} of {self.args.iterations}")

@@ -429,14 +429,15 @@ def bf16_gradient_error(path, batches=16):
     buffer.load_state_dict({key: value.numpy() for key, value in checkpoint["buffer"].items()})
     buffer.set_clock(checkpoint["loop"]["iteration"], cfg.iterations)
 
-    def gradients(seed, bf16=False, bf16_outputs=False):  # each optimizer's gradient at its step, from the checkpoint
+    def gradients(seed, bf16=False, bf16_outputs=False):
+        """Each optimizer's gradient where sac_update steps it; no step is taken, so every gradient (the actor's,
+        through the critic, too) is at the checkpoint's weights."""
         step_agent, step_optimizers = copy.deepcopy((agent, optimizers))
         grads = {}
         for name, optimizer in step_optimizers.items():
-            def record(name=name, optimizer=optimizer, step=optimizer.step):
+            def record(name=name, optimizer=optimizer):
                 grads[name] = torch.cat([w.grad.flatten() for group in optimizer.param_groups
                                          for w in group["params"] if w.grad is not None])
-                step()
             optimizer.step = record
         torch.manual_seed(seed)
         full_precision_forward = module.FullPrecisionLinear.forward
@@ -444,8 +445,8 @@ def bf16_gradient_error(path, batches=16):
             module.FullPrecisionLinear.forward = torch.nn.Linear.forward
         try:
             with torch.autocast("cpu", torch.bfloat16, enabled=bf16, cache_enabled=False):
-                rng = np.random.default_rng(seed)
-                module.sac_update(step_agent, step_optimizers, buffer, cfg, rng, -float(act_dim))
+                rng, oracle_tasks = np.random.default_rng(seed), [env.train_tasks] if module is pearl else []
+                module.sac_update(step_agent, step_optimizers, buffer, cfg, rng, -float(act_dim), *oracle_tasks)
         finally:
             module.FullPrecisionLinear.forward = full_precision_forward
         return grads
@@ -613,12 +614,14 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sections", nargs="*", help=f"sections to run (default: all of {', '.join(SECTIONS)})")
     parser.add_argument("--seconds", type=float, default=1.0, help="length of one measurement (default 1.0)")
-    parser.add_argument("--checkpoint", nargs="*", default=[], help="precision: trained runs' checkpoint.pt files "
-                        "on which to compare one step's gradients in bf16 and fp32")
+    parser.add_argument("--checkpoint", action="append", default=[], help="precision: a trained run's checkpoint.pt "
+                        "on which to compare one step's gradients in bf16 and fp32 (repeat for more)")
     args = parser.parse_args(argv)
     unknown = [name for name in args.sections if name not in SECTIONS]
     if unknown:
         parser.error(f"unknown section(s) {unknown}; choose from {list(SECTIONS)}")
+    if args.checkpoint and args.sections and "precision" not in args.sections:
+        parser.error("--checkpoint is read by the precision section only")
     print(f"python {platform.python_version()}, numpy {np.__version__}, gymnasium {gym.__version__}, "
           f"{os.cpu_count()} CPUs, {platform.processor() or platform.machine()}")
     for name in args.sections or SECTIONS:

@@ -225,7 +225,7 @@ def test_a_run_resumed_on_other_threads_pools_with_its_cell_and_is_named_not_bit
     assert [(key, [run["seed"] for run in members]) for key, members in groups.items()] == [
         (("point", "pearl", "long", ""), [0, 1])]
     analyze.write_summary(groups, tmp_path / "summary.md")
-    assert "2 runs; not bit-reproducible (resumed on other --threads): pearl long s1," in (
+    assert "about the CPU time). Resumed on other --threads, not bit-reproducible: pearl long default seed 1.\n" in (
         tmp_path / "summary.md").read_text(encoding="utf-8")
 
 

@@ -112,29 +112,50 @@ def test_a_run_killed_between_checkpoints_resumes_to_the_same_numbers(algo, tmp_
 @ALGOS
 def test_a_resume_on_other_threads_says_so_and_config_json_records_it(algo, tmp_path, capsys):
     """Another --threads sums in another order: asked for on the resume, it is said and recorded for analyze.py
-    (which calls such a run not bit-reproducible); the run's own --threads records nothing."""
-    process = start(algo, *argv(algo, tmp_path / "runs", 6))
-    run_dir = wait_for_rows(process, tmp_path / "runs", 4)  # checkpoint after 3 rows
+    (which calls such a run not bit-reproducible). The run's own --threads records nothing, a later plain resume
+    keeps the record, and a record that never reached a checkpoint (a crash) is dropped by the next resume."""
+    process = start(algo, *argv(algo, tmp_path / "runs", 9))
+    run_dir = wait_for_rows(process, tmp_path / "runs", 4)  # checkpoints after 3, 6 and 9 rows
     process.send_signal(signal.SIGKILL)
     process.wait(timeout=60)
-    same = Path(shutil.copytree(run_dir, tmp_path / "same" / run_dir.name))
+    copies = {name: Path(shutil.copytree(run_dir, tmp_path / name / run_dir.name)) for name in ("crash", "stop", "same")}
+
+    def records(folder):
+        return json.loads((folder / "config.json").read_text()).get("resumed_on_other_threads")
+
     capsys.readouterr()
     algo.main(["--resume", str(run_dir), "--threads", "2"])
     out = capsys.readouterr().out
-    assert "--threads 2, the run so far 1: from iteration 3 on it is not bit-identical" in out, out
-    config = json.loads((run_dir / "config.json").read_text())
-    assert config["resumed_on_other_threads"] == [{"after": 3, "threads": 2}] and config["threads"] == 1
-    assert (run_dir / "model.pt").is_file()
+    assert "--threads 2, the run so far 1: after iteration 3 it is not bit-identical" in out, out
+    assert records(run_dir) == [{"after": 3, "threads": 2}] and (run_dir / "model.pt").is_file()
+    assert json.loads((run_dir / "config.json").read_text())["threads"] == 1  # the first segment's
     assert "--threads 2" in " ".join(torch.load(run_dir / "checkpoint.pt", weights_only=True)["command_line"])
-    algo.main(["--resume", str(same), "--threads", "1"])
-    assert "bit-identical" not in capsys.readouterr().out
-    assert "resumed_on_other_threads" not in json.loads((same / "config.json").read_text())
-    (same / "model.pt").unlink()
-    (same / "config.json").write_text("[]")  # hand-edited: one line, not a traceback
+
+    crashed = start(algo, "--resume", str(copies["crash"]), "--threads", "2")
+    while not records(copies["crash"]):
+        assert crashed.poll() is None, crashed.stderr.read()
+        time.sleep(0.01)
+    crashed.send_signal(signal.SIGKILL)  # before its first checkpoint: the checkpoint still holds 1 thread
+    crashed.wait(timeout=60)
+    assert torch.load(copies["crash"] / "checkpoint.pt", weights_only=True)["loop"]["iteration"] == 3
+    algo.main(["--resume", str(copies["crash"])])
+    assert "bit-identical" not in capsys.readouterr().out and not records(copies["crash"])
+
+    stopped = start(algo, "--resume", str(copies["stop"]), "--threads", "2")
+    wait_for_rows(stopped, tmp_path / "stop", 7)  # past the checkpoint after 6, which holds 2 threads
+    stopped.send_signal(signal.SIGTERM)
+    assert stopped.wait(timeout=120) == 143
+    algo.main(["--resume", str(copies["stop"])])  # goes on at 2 threads: nothing new to record
+    assert "bit-identical" not in capsys.readouterr().out and records(copies["stop"]) == [{"after": 3, "threads": 2}]
+
+    algo.main(["--resume", str(copies["same"]), "--threads", "1"])
+    assert "bit-identical" not in capsys.readouterr().out and records(copies["same"]) is None
+    (copies["same"] / "model.pt").unlink()
+    (copies["same"] / "config.json").write_text("[]")  # hand-edited: one line, not a traceback
     with pytest.raises(SystemExit) as stop:
-        algo.main(["--resume", str(same), "--threads", "2"])
+        algo.main(["--resume", str(copies["same"])])
     err = capsys.readouterr().err
-    assert stop.value.code == 2 and "config.json cannot record --threads (AttributeError)" in err, err
+    assert stop.value.code == 2 and "config.json is not a run's config (AttributeError)" in err, err
 
 
 @ALGOS
