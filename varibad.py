@@ -796,22 +796,30 @@ class Run:
             self.p.error(f"--resume: {self.dir / 'checkpoint.pt'} does not fit the run built from its config "
                          f"({type(error).__name__}: {reason})")
         self.saved = self.done
-        try:  # config.json records each resume on other --threads (after which iteration, how many threads)
+        self.record_threads(threads)
+        (self.dir / "adaptation.npz").unlink(missing_ok=True)  # a final test without model.pt is redone
+        write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
+        say(f"resumed {self.dir} after iteration {self.done} of {self.args.iterations}")
+
+    def record_threads(self, threads):
+        """config.json's resumed_on_other_threads: each resume on other --threads (from there on the sums run in
+        another order), after which iteration and on how many. A record past the checkpoint died in a crash. A
+        config.json that cannot hold a record fails only the resume that needs one: the checkpoint holds the run."""
+        new = [{"after": self.done, "threads": self.args.threads}] if self.args.threads != threads else []
+        try:
             config = json.loads((self.dir / "config.json").read_text())
             recorded = config.get("resumed_on_other_threads", [])
-            kept = [segment for segment in recorded if segment["after"] < self.done]  # later: lost in a crash
+            kept = [segment for segment in recorded if segment["after"] < self.done] + new
         except (OSError, ValueError, AttributeError, KeyError, TypeError) as error:
-            self.p.error(f"--resume: {self.dir / 'config.json'} is not a run's config ({type(error).__name__})")
-        if self.args.threads != threads:  # asked for: from here on the sums run in another order
-            kept.append({"after": self.done, "threads": self.args.threads})
+            if new:
+                self.p.error(f"--resume: {self.dir / 'config.json'} cannot record --threads ({type(error).__name__})")
+            return
+        if new:
             say(f"--threads {self.args.threads}, the run so far {threads}: after iteration {self.done} it is not "
                 "bit-identical to the run left alone (config.json records it)")
         if kept != recorded:
             config["resumed_on_other_threads"] = kept
             write_atomically(self.dir / "config.json", json.dumps(config, indent=2).encode())
-        (self.dir / "adaptation.npz").unlink(missing_ok=True)  # a final test without model.pt is redone
-        write_atomically(self.dir / "progress.csv", progress_bytes(self.rows))
-        say(f"resumed {self.dir} after iteration {self.done} of {self.args.iterations}")
 
     def finish(self):
         """The final test, then model.pt (after adaptation.npz: a model.pt means the run is complete)."""

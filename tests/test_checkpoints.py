@@ -151,11 +151,11 @@ def test_a_resume_on_other_threads_says_so_and_config_json_records_it(algo, tmp_
     algo.main(["--resume", str(copies["same"]), "--threads", "1"])
     assert "bit-identical" not in capsys.readouterr().out and records(copies["same"]) is None
     (copies["same"] / "model.pt").unlink()
-    (copies["same"] / "config.json").write_text("[]")  # hand-edited: one line, not a traceback
+    (copies["same"] / "config.json").write_text("[]")  # hand-edited: a record cannot go there, in one line
     with pytest.raises(SystemExit) as stop:
-        algo.main(["--resume", str(copies["same"])])
+        algo.main(["--resume", str(copies["same"]), "--threads", "2"])
     err = capsys.readouterr().err
-    assert stop.value.code == 2 and "config.json is not a run's config (AttributeError)" in err, err
+    assert stop.value.code == 2 and "config.json cannot record --threads (AttributeError)" in err, err
 
 
 @ALGOS
